@@ -268,7 +268,8 @@ class SimDriver:
         from rcl_interfaces.srv import GetParameters
         from rclpy.parameter import parameter_value_to_python
 
-        response = self.call(self._parameter_client(node_name, "get_parameters"), GetParameters.Request(names=list(names)))
+        client = self._parameter_client(node_name, "get_parameters")
+        response = self.call(client, GetParameters.Request(names=list(names)))
         return {name: _plain(parameter_value_to_python(value)) for name, value in zip(names, response.values)}
 
     def next_diagnostics(self, timeout: float = 5.0) -> dict[str, str]:

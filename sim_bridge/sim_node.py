@@ -1,0 +1,367 @@
+"""ROS 2 node `reacher_sim`: the Reacher-v5 arm of sim_bridge.physics on topics, services and parameters.
+
+The node is a thin wrapper: parameters in, messages in and out, calls into ReacherPhysics. It is the
+clock source of the graph (it publishes /clock from sim time and never uses sim time itself). In
+lockstep mode each valid command is one control step; in realtime mode a timer steps at rate_hz
+with the last command held, and a watchdog zeroes the torque when commands stop. See docs/nodes.md.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import SetBool, Trigger
+
+from sim_bridge.faults import JOINT_LIMITS, JOINT_NAMES, validate_actuator_scale, validate_joint_range
+from sim_bridge.physics import ArmState, ReacherPhysics
+
+NODE_NAME = "reacher_sim"
+MODES = ("lockstep", "realtime")
+WORLD_FRAME = "world"
+DIAGNOSTICS_PERIOD = 1.0  # s (wall)
+DROP_WARNING_PERIOD = 2.0  # s (wall) between two warnings about dropped commands
+
+
+class InvalidParameterError(ValueError):
+    """A start-up parameter value the node refuses (the same reason a runtime set would get)."""
+
+
+def _range_parameter(name: str) -> str:
+    return f"joint_range.{name}"
+
+
+def _stamp(sim_time: float) -> Time:
+    nanoseconds = round(sim_time * 1e9)
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def command_action(data: Sequence[float], n_actuators: int) -> np.ndarray:
+    """A joint_commands payload as an action, or ValueError saying why it must be dropped."""
+    action = np.asarray(data, dtype=np.float64)
+    if action.shape != (n_actuators,):
+        raise ValueError(f"{action.size} values instead of {n_actuators}")
+    if not np.all(np.isfinite(action)):
+        raise ValueError(f"non-finite value in {action.tolist()}")
+    return action
+
+
+class ReacherSimNode(Node):
+    """Publishes the arm's state, steps it on commands (lockstep) or a timer (realtime), holds its faults."""
+
+    def __init__(self) -> None:
+        # The sim is the clock source: it must never wait for /clock itself.
+        super().__init__(NODE_NAME, parameter_overrides=[Parameter("use_sim_time", value=False)])
+        self._declare_parameters()
+        self._physics = ReacherPhysics(seed=self._param("seed"))
+        self._apply_fault_parameters(self._physics_parameter_names())
+        self._pending_seed: int | None = None
+        self._paused = False
+        self._action = np.zeros(self._physics.n_actuators)
+        self._last_command_wall = -math.inf
+        self._watchdog_engaged = False
+        self._steps = 0
+        self._resets = 0
+        self._dropped = 0
+        self._dropped_at_last_diagnostics = 0
+        self._last_drop_reason = ""
+        self._ignored_while_paused = 0
+        self._published_since_heartbeat = False
+
+        self._clock_pub = self.create_publisher(Clock, "/clock", 10)
+        self._joint_pub = self.create_publisher(JointState, "joint_states", 10)
+        self._target_pub = self.create_publisher(PointStamped, "target", 10)
+        self._fingertip_pub = self.create_publisher(PointStamped, "fingertip", 10)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
+        self._last_messages = self._state_messages(self._physics.state())
+        self.create_subscription(Float64MultiArray, "joint_commands", self._on_command, 10)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.create_service(SetBool, "~/pause", self._on_pause)
+        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
+        self._step_timer = None
+        self._heartbeat_timer = None
+        self._configure_timers()
+
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self._publish(*self._last_messages)
+        self.get_logger().info(
+            f"{self._param('mode')} mode, seed {self._param('seed')}; "
+            f"commands on {self.resolve_topic_name('joint_commands')}"
+        )
+
+    # ---- parameters -------------------------------------------------------------------------
+
+    def _declare_parameters(self) -> None:
+        def descriptor(description: str, *, constraints: str = "", floats: tuple[float, float] | None = None,
+                       ints: tuple[int, int] | None = None) -> ParameterDescriptor:
+            result = ParameterDescriptor(description=description, additional_constraints=constraints)
+            if floats is not None:
+                result.floating_point_range = [FloatingPointRange(from_value=floats[0], to_value=floats[1])]
+            if ints is not None:
+                result.integer_range = [IntegerRange(from_value=ints[0], to_value=ints[1], step=1)]
+            return result
+
+        self.declare_parameter("mode", "lockstep", descriptor(
+            "lockstep: one control step per valid command; realtime: a timer steps at rate_hz, last command held",
+            constraints="lockstep or realtime"))
+        self.declare_parameter("rate_hz", 50.0, descriptor(
+            "realtime mode: control steps per wall second (50 = real time, one step is 0.02 s of sim time)",
+            floats=(1.0, 1000.0)))
+        self.declare_parameter("seed", 0, descriptor(
+            "seed of the arm pose and target; setting it (even to the same value) reseeds the next ~/reset",
+            ints=(0, 2**31 - 1)))
+        self.declare_parameter("command_timeout", 0.5, descriptor(
+            "realtime mode watchdog: zero torque once no valid command came for this many wall seconds",
+            floats=(0.01, 60.0)))
+        self.declare_parameter("republish_period", 0.5, descriptor(
+            "lockstep mode heartbeat: while no command arrives the current state is re-published (same stamp) "
+            "about this often, in wall seconds", floats=(0.01, 60.0)))
+        self.declare_parameter("actuator_scale", [1.0] * ReacherPhysics.n_actuators, descriptor(
+            "gain scale per actuator (actuator damage fault), 1.0 = undamaged",
+            constraints=f"{ReacherPhysics.n_actuators} values, each in (0, 1]"))
+        for joint in JOINT_NAMES:
+            own = JOINT_LIMITS[joint]
+            own_text = "unlimited" if own is None else f"[{own[0]}, {own[1]}]"
+            joint_descriptor = descriptor(
+                f"range of {joint} in rad (reduced range of motion fault); empty = its own range ({own_text})",
+                constraints="[] or [lo, hi] with lo < hi" + ("" if own is None else f" inside {own_text}"))
+            name = _range_parameter(joint)
+            if own is None:
+                # An empty default would be typed as a byte array; declare the type, then set [].
+                declared = self.declare_parameter(name, Parameter.Type.DOUBLE_ARRAY, joint_descriptor)
+                if declared.type_ == Parameter.Type.NOT_SET:
+                    self.set_parameters([Parameter(name, Parameter.Type.DOUBLE_ARRAY, [])])
+            else:
+                self.declare_parameter(name, list(own), joint_descriptor)
+        # Start-up values (parameter file, command line) pass the same checks as runtime sets.
+        checked = self._validate_parameters(self.get_parameters(["mode", *self._physics_parameter_names()]))
+        if not checked.successful:
+            raise InvalidParameterError(checked.reason)
+
+    @staticmethod
+    def _physics_parameter_names() -> list[str]:
+        return ["actuator_scale", *(_range_parameter(joint) for joint in JOINT_NAMES)]
+
+    def _param(self, name: str):
+        return self.get_parameter(name).value
+
+    def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """On-set: refuse anything the physics or the node cannot take, with the reason; nothing changes then."""
+        for parameter in parameters:
+            try:
+                if parameter.name == "use_sim_time" and parameter.value:
+                    raise ValueError("reacher_sim is the clock source (/clock); use_sim_time must stay false")
+                if parameter.name == "mode" and parameter.value not in MODES:
+                    raise ValueError(f"mode {parameter.value!r} is not one of {', '.join(MODES)}")
+                if parameter.name == "actuator_scale":
+                    validate_actuator_scale(list(parameter.value), ReacherPhysics.n_actuators)
+                if parameter.name.startswith("joint_range."):
+                    validate_joint_range(parameter.name.removeprefix("joint_range."), list(parameter.value))
+            except ValueError as error:  # FaultError is a ValueError
+                return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        """Post-set: the values are validated and stored; hand them to the physics and the timers."""
+        names = {parameter.name for parameter in parameters}
+        self._apply_fault_parameters([name for name in self._physics_parameter_names() if name in names])
+        if "seed" in names:
+            self._pending_seed = self._param("seed")
+        if names & {"mode", "rate_hz", "republish_period"}:
+            self._configure_timers()
+
+    def _apply_fault_parameters(self, names: list[str]) -> None:
+        for name in names:
+            value = list(self._param(name))
+            if name == "actuator_scale":
+                self._physics.set_actuator_scale(value)
+            else:
+                self._physics.set_joint_range(name.removeprefix("joint_range."), value or None)
+
+    def _configure_timers(self) -> None:
+        for timer in (self._step_timer, self._heartbeat_timer):
+            if timer is not None:
+                self.destroy_timer(timer)
+        self._step_timer = None
+        if self._param("mode") == "realtime":
+            self._step_timer = self.create_timer(1.0 / self._param("rate_hz"), self._on_tick)
+        self._heartbeat_timer = self.create_timer(self._param("republish_period"), self._on_heartbeat)
+
+    # ---- stepping ---------------------------------------------------------------------------
+
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        try:
+            action = command_action(msg.data, self._physics.n_actuators)
+        except ValueError as error:
+            self._dropped += 1
+            self._last_drop_reason = str(error)
+            self.get_logger().warning(
+                f"dropped joint command ({error}); {self._dropped} dropped so far",
+                throttle_duration_sec=DROP_WARNING_PERIOD)
+            return
+        if self._param("mode") == "realtime":
+            self._action = action
+            self._last_command_wall = time.monotonic()
+        elif self._paused:
+            self._ignored_while_paused += 1
+        else:
+            self._step(action)
+
+    def _on_tick(self) -> None:
+        """Realtime mode: one control step with the held command, or zero torque if commands stopped."""
+        if self._paused:
+            return
+        stale = time.monotonic() - self._last_command_wall > self._param("command_timeout")
+        if stale != self._watchdog_engaged:
+            self._watchdog_engaged = stale
+            if stale:  # (rclpy refuses two severities from one call site)
+                self.get_logger().warning("watchdog: no command within command_timeout, zero torque")
+            else:
+                self.get_logger().info("watchdog: commands back, torque applied again")
+        self._step(np.zeros_like(self._action) if stale else self._action)
+
+    def _step(self, action: np.ndarray) -> None:
+        state = self._physics.step(action)
+        self._steps += 1
+        self._publish_state(state)
+
+    def _on_heartbeat(self) -> None:
+        if not self._published_since_heartbeat:
+            self._publish(*self._last_messages)
+        self._published_since_heartbeat = False
+
+    # ---- publishing -------------------------------------------------------------------------
+
+    def _publish_state(self, state: ArmState) -> None:
+        self._last_messages = self._state_messages(state)
+        self._publish(*self._last_messages)
+
+    def _state_messages(self, state: ArmState) -> tuple[Clock, JointState, PointStamped, PointStamped]:
+        """The messages of one state: /clock first, then joint_states, target, fingertip, one stamp."""
+        stamp = _stamp(state.time)
+        joints = JointState()
+        joints.header.stamp = stamp
+        joints.name = list(JOINT_NAMES)
+        joints.position = state.qpos.tolist()
+        joints.velocity = state.qvel.tolist()
+        joints.effort = state.joint_torque.tolist()
+        target = self._point(stamp, state.target)
+        fingertip = self._point(stamp, state.fingertip)
+        return Clock(clock=stamp), joints, target, fingertip
+
+    def _publish(self, clock: Clock, joints: JointState, target: PointStamped, fingertip: PointStamped) -> None:
+        self._clock_pub.publish(clock)  # first: a node on sim time sees the time before the state stamped with it
+        self._joint_pub.publish(joints)
+        self._target_pub.publish(target)
+        self._fingertip_pub.publish(fingertip)
+        self._published_since_heartbeat = True
+
+    @staticmethod
+    def _point(stamp: Time, position: np.ndarray) -> PointStamped:
+        point = PointStamped()
+        point.header.stamp = stamp
+        point.header.frame_id = WORLD_FRAME
+        point.point.x, point.point.y, point.point.z = (float(v) for v in position)
+        return point
+
+    def _publish_diagnostics(self) -> None:
+        new_drops = self._dropped - self._dropped_at_last_diagnostics
+        self._dropped_at_last_diagnostics = self._dropped
+        scales = self._physics.actuator_scales
+        ranges = self._physics.joint_ranges
+        fault_active = any(s != 1.0 for s in scales) or any(
+            r not in (None, JOINT_LIMITS[j]) for j, r in ranges.items())
+        mode = self._param("mode")
+        problems = []
+        if new_drops:
+            problems.append(f"{new_drops} invalid commands dropped ({self._last_drop_reason})")
+        if self._watchdog_engaged:
+            problems.append("watchdog: no commands, zero torque")
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.WARN if problems else DiagnosticStatus.OK,
+            name=f"{self.get_name()}: simulation",
+            hardware_id="mujoco_reacher_v5",
+            message="; ".join(problems) or f"{mode}{', paused' if self._paused else ''}",
+        )
+        values = {
+            "mode": mode,
+            "paused": str(self._paused).lower(),
+            "sim_time": f"{self._physics.state().time:.6f}",
+            "steps": str(self._steps),
+            "resets": str(self._resets),
+            "dropped_commands": str(self._dropped),
+            "last_drop_reason": self._last_drop_reason,
+            "ignored_while_paused": str(self._ignored_while_paused),
+            "watchdog_engaged": str(self._watchdog_engaged).lower(),
+            "fault_active": str(fault_active).lower(),
+            "actuator_scale": json.dumps(list(scales)),
+            **{_range_parameter(j): json.dumps(None if r is None else list(r)) for j, r in ranges.items()},
+        }
+        status.values = [KeyValue(key=key, value=value) for key, value in values.items()]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self._last_messages[0].clock
+        self._diagnostics_pub.publish(array)
+
+    # ---- services ---------------------------------------------------------------------------
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """New target and arm pose (one control step of sim time); publishes and returns the new state."""
+        state = self._physics.reset(seed=self._pending_seed)
+        self._pending_seed = None
+        self._resets += 1
+        self._publish_state(state)
+        response.success = True
+        response.message = json.dumps({
+            "sim_time": state.time,
+            "stamp": {"sec": self._last_messages[0].clock.sec, "nanosec": self._last_messages[0].clock.nanosec},
+            "qpos": state.qpos.tolist(),
+            "qvel": state.qvel.tolist(),
+            "joint_torque": state.joint_torque.tolist(),
+            "target": state.target.tolist(),
+            "fingertip": state.fingertip.tolist(),
+        })
+        return response
+
+    def _on_pause(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        was_paused, self._paused = self._paused, bool(request.data)
+        if was_paused and not self._paused:
+            self._publish(*self._last_messages)  # a lockstep peer waiting for a state can go on at once
+        response.success = True
+        response.message = "paused" if self._paused else "running"
+        return response
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = ReacherSimNode()
+        rclpy.spin(node)
+    except InvalidParameterError as error:
+        get_logger(NODE_NAME).fatal(f"refusing to start: {error}")
+        raise SystemExit(2) from None
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,269 @@
+"""ROS 2 node `fault_injector`: breaks the simulated arm at runtime through the sim node's parameters.
+
+`ros2 param set /fault_injector fault actuator_damage` switches a fault. The on-set callback
+validates (sim_bridge.faults, the same checks as the sim), the post-set callback sends the fault's
+sim parameters (actuator_scale, joint_range.*) to the sim in one atomic SetParametersAtomically
+request, and only when the sim confirms is the switch published on fault_events (transient local,
+so a late recorder still gets the current fault). See docs/nodes.md.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Sequence
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.srv import SetParametersAtomically
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import String
+
+from sim_bridge.faults import FAULT_NAMES, JOINT_LIMITS, N_ACTUATORS, FaultError, FaultSpec
+from sim_bridge.physics import ReacherPhysics
+from winflow_ros.fault_schedule import ENTRY_FORMAT, FaultSchedule, ScheduledSwitch, parse_schedule
+
+NODE_NAME = "fault_injector"
+FAULT_PARAMETERS = {  # parameter name -> FaultSpec field
+    "fault": "name",
+    "actuator_damage.scale": "scale",
+    "actuator_damage.actuators": "actuators",
+    "reduced_rom.joint": "joint",
+    "reduced_rom.range": "joint_range",
+}
+FAULT_EVENTS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
+SYNC_PERIOD = 0.5  # s (wall): how often a fault the sim has not confirmed yet is retried
+APPLY_TIMEOUT = 5.0  # s (wall): a request the sim has not answered by then is abandoned and retried
+ABSENT_GRACE = 2.0  # s (wall): the sim may be starting; only then is its absence an error
+
+
+def sim_parameter_values(spec: FaultSpec) -> dict[str, list[float]]:
+    """The sim node parameters that put the arm in the state of `spec` (joint's own range written out)."""
+    values = {"actuator_scale": list(spec.actuator_scales(N_ACTUATORS))}
+    for joint, joint_range in spec.joint_ranges().items():
+        values[f"joint_range.{joint}"] = list(joint_range or JOINT_LIMITS[joint] or ())
+    return values
+
+
+def fault_settings(spec: FaultSpec) -> dict[str, object]:
+    """The settings that matter for the active fault, under their parameter names."""
+    settings: dict[str, object] = {}
+    if spec.damages_actuators:
+        settings["actuator_damage.scale"] = spec.scale
+        settings["actuator_damage.actuators"] = list(spec.actuators)
+    if spec.reduces_rom:
+        settings["reduced_rom.joint"] = spec.joint
+        settings["reduced_rom.range"] = list(spec.joint_range)
+    return settings
+
+
+def _schedule_switches(schedule: Sequence[str]) -> tuple[ScheduledSwitch, ...]:
+    """The `schedule` parameter's switches; `step=n` entries count control periods of the sim."""
+    return parse_schedule(list(schedule), ReacherPhysics.control_dt)
+
+
+def _same_switch(spec: FaultSpec, other: FaultSpec | None) -> bool:
+    """Equal as the arm sees them: a setting of an inactive fault does not make another switch."""
+    return other is not None and (spec.name, fault_settings(spec)) == (other.name, fault_settings(other))
+
+
+class FaultInjectorNode(Node):
+    """Holds the wanted fault as parameters and keeps the sim node's fault parameters in step with it."""
+
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        self._declare_parameters()
+        sim_node = self.get_parameter("sim_node").value
+        self._lock = threading.Lock()  # the parameter service and the sim's answers run on different threads
+        self._desired = self._fault_spec({})
+        self._applied: FaultSpec | None = None  # what the sim last confirmed
+        self._refused: FaultSpec | None = None  # what the sim last refused (not retried until set again)
+        self._desired_source = "startup"  # what asked for the wanted fault: a parameter set or a schedule entry
+        self._switch_source = "parameter"
+        self._in_flight: tuple[FaultSpec, str, float, Future] | None = None
+        self._absent_since: float | None = None
+        self._sim_time: float | None = None
+        self._schedule = FaultSchedule(_schedule_switches(self.get_parameter("schedule").value))
+
+        self._events_pub = self.create_publisher(String, "fault_events", FAULT_EVENTS_QOS)
+        self._client = self.create_client(SetParametersAtomically, f"{sim_node}/set_parameters_atomically",
+                                          callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(Clock, "/clock", self._on_clock,
+                                 QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.create_timer(SYNC_PERIOD, self._sync)
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.get_logger().info(f"fault {self._desired.name!r}; sim parameters via {self._client.srv_name}")
+
+    # ---- parameters -------------------------------------------------------------------------
+
+    def _declare_parameters(self) -> None:
+        def descriptor(description: str, constraints: str = "", **fields) -> ParameterDescriptor:
+            return ParameterDescriptor(description=description, additional_constraints=constraints, **fields)
+
+        defaults = FaultSpec()
+        self.declare_parameter("fault", defaults.name, descriptor(
+            "the fault the arm should have", " | ".join(FAULT_NAMES)))
+        self.declare_parameter("actuator_damage.scale", defaults.scale, descriptor(
+            "gain factor of each damaged actuator (joint torque x scale)", "in (0, 1]",
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)]))
+        self.declare_parameter("actuator_damage.actuators", list(defaults.actuators), descriptor(
+            "indices of the damaged actuators", f"distinct indices in 0..{N_ACTUATORS - 1}, at least one"))
+        self.declare_parameter("reduced_rom.joint", defaults.joint, descriptor(
+            "joint whose range of motion is reduced", " | ".join(JOINT_LIMITS)))
+        self.declare_parameter("reduced_rom.range", list(defaults.joint_range), descriptor(
+            "reduced range [lo, hi] of reduced_rom.joint in rad", "lo < hi, inside the joint's own range"))
+        self.declare_parameter("sim_node", "reacher_sim", descriptor(
+            "name of the sim node whose parameters carry the fault (relative names follow the namespace)",
+            read_only=True))
+        declared = self.declare_parameter("schedule", Parameter.Type.STRING_ARRAY, descriptor(
+            "timed fault switches for experiments; each fires once when sim time reaches it", ENTRY_FORMAT))
+        if declared.type_ == Parameter.Type.NOT_SET:  # an empty default would be typed as a byte array
+            self.set_parameters([Parameter("schedule", Parameter.Type.STRING_ARRAY, [])])
+        checked = self._validate_parameters(self.get_parameters([*FAULT_PARAMETERS, "schedule"]))
+        if not checked.successful:
+            raise FaultError(checked.reason)
+
+    def _fault_spec(self, updates: dict[str, object]) -> FaultSpec:
+        """The FaultSpec of the current parameters with `updates` (name -> value) laid over them."""
+        fields = {}
+        for name, field in FAULT_PARAMETERS.items():
+            value = updates[name] if name in updates else self.get_parameter(name).value
+            fields[field] = tuple(value) if field in ("actuators", "joint_range") else value
+        return FaultSpec(**fields)
+
+    def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """On-set: the fault with these values must be valid, and so must a new schedule; else nothing changes."""
+        updates = {parameter.name: parameter.value for parameter in parameters}
+        try:
+            if "schedule" in updates:
+                _schedule_switches(updates["schedule"])
+            self._fault_spec(updates).validate(N_ACTUATORS)
+        except FaultError as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        """Post-set: a new schedule replaces the old one; a fault change is sent to the sim (never waited for)."""
+        names = {parameter.name for parameter in parameters}
+        if "schedule" in names:
+            # Due switches fire on the next /clock (the sim re-publishes it even when idle).
+            self._schedule = FaultSchedule(_schedule_switches(self.get_parameter("schedule").value))
+        if names & FAULT_PARAMETERS.keys():
+            with self._lock:
+                self._desired = self._fault_spec({})
+                self._desired_source = self._switch_source
+                self._refused = None  # setting it again is asking again
+                if "fault" in names:
+                    self._applied = None  # setting `fault`, even to its value, re-applies it (e.g. after a sim restart)
+            self._sync()
+
+    # ---- schedule ---------------------------------------------------------------------------
+
+    def _on_clock(self, msg: Clock) -> None:
+        self._sim_time = msg.clock.sec + msg.clock.nanosec * 1e-9
+        self._check_schedule()
+
+    def _check_schedule(self) -> None:
+        switch = None if self._sim_time is None else self._schedule.due(self._sim_time)
+        if switch is None:
+            return
+        self.get_logger().info(f"schedule {switch.entry!r} at sim time {self._sim_time:.3f} s")
+        self._switch_source = f"schedule {switch.entry}"
+        result = self.set_parameters([Parameter("fault", value=switch.fault)])[0]
+        self._switch_source = "parameter"
+        if not result.successful:
+            self.get_logger().error(f"schedule {switch.entry!r} refused: {result.reason}")
+
+    # ---- keeping the sim in step ------------------------------------------------------------
+
+    def _sync(self) -> None:
+        """Send the wanted fault to the sim unless it has it, refused it, or a request is on its way."""
+        with self._lock:
+            if self._in_flight is not None:
+                spec, _, sent, future = self._in_flight
+                if time.monotonic() - sent < APPLY_TIMEOUT:
+                    return
+                self._client.remove_pending_request(future)
+                self._in_flight = None
+                self.get_logger().error(f"{self._client.srv_name} did not answer within {APPLY_TIMEOUT} s; "
+                                        f"fault {spec.name!r} not applied, retrying")
+            if any(_same_switch(self._desired, spec) for spec in (self._applied, self._refused)):
+                return
+            if not self._client.service_is_ready():
+                now = time.monotonic()
+                self._absent_since = self._absent_since or now
+                if now - self._absent_since >= ABSENT_GRACE:
+                    self.get_logger().error(
+                        f"sim parameter service {self._client.srv_name} is not available: fault "
+                        f"{self._desired.name!r} not applied, nothing published; it is applied when the sim appears",
+                        throttle_duration_sec=10.0)
+                return
+            self._absent_since = None
+            request = SetParametersAtomically.Request(parameters=[
+                Parameter(name, Parameter.Type.DOUBLE_ARRAY, value).to_parameter_msg()
+                for name, value in sim_parameter_values(self._desired).items()
+            ])
+            future = self._client.call_async(request)
+            self._in_flight = (self._desired, self._desired_source, time.monotonic(), future)
+        future.add_done_callback(self._on_sim_answer)
+
+    def _on_sim_answer(self, future: Future) -> None:
+        with self._lock:
+            if self._in_flight is None or self._in_flight[3] is not future:
+                return  # abandoned after a timeout
+            spec, source, _, _ = self._in_flight
+            self._in_flight = None
+            result = future.result().result
+            if result.successful:
+                self._applied = spec
+                self._publish_event(spec, source)
+            else:
+                self._refused = spec
+                self.get_logger().error(f"sim refused fault {spec.name!r}: {result.reason}; nothing published")
+        self._sync()  # the wanted fault may have changed while this one was on its way
+
+    def _publish_event(self, spec: FaultSpec, source: str) -> None:
+        sim_time = self._sim_time
+        event = {
+            "fault": spec.name,
+            "settings": fault_settings(spec),
+            "sim_time": sim_time,
+            "step": None if sim_time is None else round(sim_time / ReacherPhysics.control_dt),
+            "wall_time": time.time(),
+            "source": source,
+            "sim_parameters": sim_parameter_values(spec),
+        }
+        self._events_pub.publish(String(data=json.dumps(event)))
+        self.get_logger().info(f"fault {spec.name!r} applied at sim time {sim_time}")
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = FaultInjectorNode()
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
+    except FaultError as error:
+        get_logger(NODE_NAME).fatal(f"refusing to start: {error}")
+        raise SystemExit(2) from None
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
