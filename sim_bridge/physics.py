@@ -36,6 +36,19 @@ class ArmState:
     time: float  # sim time (s); monotonic across resets, a reset takes one control step
 
 
+def validate_action(action: Sequence[float] | np.ndarray, n_actuators: int) -> np.ndarray:
+    """The action as a float64 vector, or ValueError saying why it cannot be applied (wrong length, NaN/inf)."""
+    try:
+        ctrl = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"action must be {n_actuators} numbers: {error}") from None
+    if ctrl.shape != (n_actuators,):
+        raise ValueError(f"action must have {n_actuators} values, got shape {ctrl.shape}")
+    if not np.isfinite(ctrl).all():
+        raise ValueError(f"action must be finite, got {ctrl.tolist()}")
+    return ctrl
+
+
 class ReacherPhysics:
     """The Reacher-v5 arm: seeded reset, one control step per step(), runtime faults."""
 
@@ -132,14 +145,7 @@ class ReacherPhysics:
 
         ValueError on a wrong-length or non-finite action; the simulation is then left untouched.
         """
-        try:
-            ctrl = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"action must be {self.n_actuators} numbers: {error}") from None
-        if ctrl.shape != (self.n_actuators,):
-            raise ValueError(f"action must have {self.n_actuators} values, got shape {ctrl.shape}")
-        if not np.isfinite(ctrl).all():
-            raise ValueError(f"action must be finite, got {ctrl.tolist()}")
+        ctrl = validate_action(action, self.n_actuators)
         self._data.ctrl[:] = np.clip(ctrl, self._ctrl_low, self._ctrl_high)
         mujoco.mj_step(self._model, self._data, nstep=FRAME_SKIP)
         return self.state()

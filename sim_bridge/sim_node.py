@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Sequence
 
 import numpy as np
 import rclpy
@@ -28,7 +27,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from sim_bridge.faults import JOINT_LIMITS, JOINT_NAMES, validate_actuator_scale, validate_joint_range
-from sim_bridge.physics import ArmState, ReacherPhysics
+from sim_bridge.physics import ArmState, ReacherPhysics, validate_action
 
 NODE_NAME = "reacher_sim"
 MODES = ("lockstep", "realtime")
@@ -48,16 +47,6 @@ def _range_parameter(name: str) -> str:
 def _stamp(sim_time: float) -> Time:
     nanoseconds = round(sim_time * 1e9)
     return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
-
-
-def command_action(data: Sequence[float], n_actuators: int) -> np.ndarray:
-    """A joint_commands payload as an action, or ValueError saying why it must be dropped."""
-    action = np.asarray(data, dtype=np.float64)
-    if action.shape != (n_actuators,):
-        raise ValueError(f"{action.size} values instead of {n_actuators}")
-    if not np.all(np.isfinite(action)):
-        raise ValueError(f"non-finite value in {action.tolist()}")
-    return action
 
 
 class ReacherSimNode(Node):
@@ -206,7 +195,7 @@ class ReacherSimNode(Node):
 
     def _on_command(self, msg: Float64MultiArray) -> None:
         try:
-            action = command_action(msg.data, self._physics.n_actuators)
+            action = validate_action(msg.data, self._physics.n_actuators)
         except ValueError as error:
             self._dropped += 1
             self._last_drop_reason = str(error)
