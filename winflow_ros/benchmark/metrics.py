@@ -1,0 +1,170 @@
+"""The paper's evaluation metrics on learning curves (pure numpy, no ROS, no torch).
+
+A learning curve is a sequence of evaluation points: at each one the policy ran `n` deterministic
+episodes and the point holds their mean dense return and its standard deviation. The definitions
+here are the ones docs/experiments.md states; the report and the per-run summaries both use them.
+
+Standard deviations of evaluation returns and of the final performance are population standard
+deviations (numpy's default, ddof=0), as winflow_ros.flownets.trainer.evaluate reports them; the
+across-seed bands use the sample standard deviation (ddof=1) with a Student-t quantile.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+FINAL_EVALUATIONS = 20  # the paper: mean and std of the last 20 evaluations
+
+# Two-sided 95% Student-t critical values t_{0.975, df}, df = 1..30 (for the across-seed bands:
+# with 3 seeds the normal 1.96 would understate the interval by a factor of two).
+_T_975 = (
+    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+    2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
+    2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+)
+_Z_975 = 1.960
+
+
+def ci_width(std: float, n: int) -> float:
+    """The paper's 95% confidence-interval width of one evaluation point: 2 * std / sqrt(n)."""
+    if n < 1:
+        raise ValueError(f"ci_width needs n >= 1 rollouts, got {n}")
+    return 2.0 * std / math.sqrt(n)
+
+
+def t_critical_975(df: int) -> float:
+    """Two-sided 95% Student-t critical value for df degrees of freedom (normal beyond 30)."""
+    if df < 1:
+        raise ValueError(f"a t interval needs df >= 1, got {df}")
+    return _T_975[df - 1] if df <= len(_T_975) else _Z_975
+
+
+@dataclass(frozen=True)
+class FinalPerformance:
+    """Mean and std of the last `n` evaluation means (n = min(20, number of evaluations))."""
+
+    mean: float
+    std: float
+    n: int
+
+
+def final_performance(means: Sequence[float], last: int = FINAL_EVALUATIONS) -> FinalPerformance:
+    """The paper's average final performance: mean and std of the last `last` evaluation means.
+
+    A curve shorter than `last` uses all its points (FinalPerformance.n says how many)."""
+    array = _finite_array(means, "means")
+    if array.size == 0:
+        raise ValueError("final performance of an empty curve")
+    if last < 1:
+        raise ValueError(f"final performance needs last >= 1, got {last}")
+    tail = array[-last:]
+    return FinalPerformance(mean=float(tail.mean()), std=float(tail.std()), n=int(tail.size))
+
+
+@dataclass(frozen=True)
+class SampleEfficiencySettings:
+    """How 'the return has stabilised' is decided (see sample_efficiency)."""
+
+    window: int = 5
+    rel_tolerance: float = 0.05
+    abs_tolerance: float = 0.5
+
+    def __post_init__(self) -> None:
+        if isinstance(self.window, bool) or not isinstance(self.window, int) or self.window < 1:
+            raise ValueError(f"sample-efficiency window must be an integer >= 1, got {self.window!r}")
+        for name in ("rel_tolerance", "abs_tolerance"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"sample-efficiency {name} must be a finite number >= 0, got {value!r}")
+        if self.rel_tolerance == 0 and self.abs_tolerance == 0:
+            raise ValueError("sample-efficiency tolerances are both 0: the band would be empty")
+
+    def band(self, final_mean: float) -> float:
+        """Half-width of the tolerance band around the final performance."""
+        return max(self.rel_tolerance * abs(final_mean), self.abs_tolerance)
+
+
+def sample_efficiency(
+    steps: Sequence[int],
+    means: Sequence[float],
+    settings: SampleEfficiencySettings = SampleEfficiencySettings(),
+    final_mean: float | None = None,
+) -> int | None:
+    """Env steps until the curve has reached its final performance and stays there.
+
+    With evaluation means y_0..y_{N-1} at steps s_0 < ... < s_{N-1}, final performance mu
+    (final_performance(means).mean unless given), band half-width
+    h = max(rel_tolerance * |mu|, abs_tolerance) and window W, the window means are
+    w_i = mean(y_i .. y_{i+W-1}) for i = 0..N-W. The sample efficiency is s_i for the smallest i
+    such that every w_k with k >= i lies within [mu - h, mu + h].
+
+    Returns None when the curve has fewer than W points or its last window lies outside the band
+    (it has not stabilised within the budget).
+    """
+    step_array = np.asarray(steps, dtype=np.int64)
+    mean_array = _finite_array(means, "means")
+    if step_array.shape != mean_array.shape:
+        raise ValueError(f"steps ({step_array.size}) and means ({mean_array.size}) differ in length")
+    if step_array.size > 1 and np.any(np.diff(step_array) <= 0):
+        raise ValueError("evaluation steps must be strictly increasing")
+    window = settings.window
+    if mean_array.size < window:
+        return None
+    mu = final_performance(mean_array).mean if final_mean is None else final_mean
+    half_width = settings.band(mu)
+    window_means = np.convolve(mean_array, np.ones(window) / window, mode="valid")
+    inside = np.abs(window_means - mu) <= half_width + 1e-12
+    if not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    first = 0 if outside.size == 0 else int(outside[-1]) + 1
+    return int(step_array[first])
+
+
+@dataclass(frozen=True)
+class SeedBand:
+    """Across-seed mean curve with its 95% t interval; lower/upper are None for one seed."""
+
+    mean: np.ndarray
+    lower: np.ndarray | None
+    upper: np.ndarray | None
+    n_seeds: int
+
+
+def seed_band(curves: Sequence[Sequence[float]]) -> SeedBand:
+    """Mean over seeds of equally long curves, with mean +- t_{0.975, n-1} * std / sqrt(n)."""
+    array = np.asarray(curves, dtype=np.float64)
+    if array.ndim != 2 or array.shape[0] == 0 or array.shape[1] == 0:
+        raise ValueError(f"seed_band needs a non-empty (seeds, points) array, got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError("seed_band: curves contain NaN or inf")
+    mean = array.mean(axis=0)
+    n = array.shape[0]
+    if n == 1:
+        return SeedBand(mean=mean, lower=None, upper=None, n_seeds=1)
+    half = t_critical_975(n - 1) * array.std(axis=0, ddof=1) / math.sqrt(n)
+    return SeedBand(mean=mean, lower=mean - half, upper=mean + half, n_seeds=n)
+
+
+def _finite_array(values: Sequence[float], name: str) -> np.ndarray:
+    array = np.asarray(values, dtype=np.float64)
+    if array.ndim != 1:
+        raise ValueError(f"{name} must be one-dimensional, got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return array
+
+
+def curve_metrics(steps: Sequence[int], means: Sequence[float], settings: SampleEfficiencySettings) -> dict[str, float | int | None]:
+    """Final performance and sample efficiency of one curve, as a JSON-friendly dict."""
+    final = final_performance(means)
+    efficiency = sample_efficiency(steps, means, settings, final_mean=final.mean)
+    return {
+        "final_mean": final.mean,
+        "final_std": final.std,
+        "final_evaluations": final.n,
+        "sample_efficiency_steps": efficiency,
+    }
