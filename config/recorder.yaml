@@ -1,0 +1,10 @@
+# Parameters of the recorder node (winflow_ros/recorder_node.py); reference: docs/policy.md.
+#   ros2 run winflow_ros recorder --ros-args --params-file config/recorder.yaml -p output:=runs/bag1
+recorder:
+  ros__parameters:
+    # Topics to record; known ones (these) are subscribed at start-up with their publishers' QoS,
+    # others as soon as the graph shows their type.
+    topics: [joint_states, target, fingertip, /clock, joint_commands, fault_events,
+             learning/episode, learning/episode_return, learning/phase, diagnostics]
+    storage: mcap          # mcap | sqlite3
+    output: ""             # bag directory to create (must not exist); empty: ./winflow_bag_<date_time>

@@ -1,0 +1,79 @@
+"""The main job end to end: every node its own process over real DDS, a short budget, bag and report checked."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+from rosbags.highlevel import AnyReader
+
+from ros_helpers import REPO_ROOT, ros_env
+
+STEPS, WARMUP = 1500, 500
+
+
+def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, "-m", "winflow_ros.main_job", "--steps", str(STEPS), "--warmup-steps", str(WARMUP),
+         "--fault", "actuator_damage", "--fault-at", "0.5", "--out", str(out),
+         "--domain-id", os.environ["ROS_DOMAIN_ID"]],
+        cwd=REPO_ROOT, env=ros_env(), capture_output=True, text=True, timeout=400)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    for name in ("policy", "fault_injector", "sim", "recorder"):
+        assert f"stopped {name} (exit code 0)" in result.stdout
+    assert f"/{STEPS} env steps | episode" in result.stdout  # progress lines
+    assert "fault 'actuator_damage' switched on at" in result.stdout
+
+    bag = out / "bag"
+    assert yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["storage_identifier"] \
+        == "mcap"
+    episodes, faults, sim_status = [], [], []
+    with AnyReader([bag]) as reader:
+        for connection, _, raw in reader.messages():
+            msg = reader.deserialize(raw, connection.msgtype)
+            if connection.topic == "/learning/episode":
+                episodes.append(json.loads(msg.data))
+            elif connection.topic == "/fault_events":
+                faults.append(json.loads(msg.data))
+            elif connection.topic == "/diagnostics":
+                sim_status += [{kv.key: kv.value for kv in s.values}
+                               for s in msg.status if s.name.startswith("reacher_sim")]
+    # Every episode from the first on, warm-up then dual training, to the budget.
+    assert [e["env_steps"] for e in episodes] == list(range(50, STEPS + 1, 50))
+    phases = [e["phase"] for e in episodes]
+    assert phases == ["warmup"] * (WARMUP // 50) + ["dual"] * ((STEPS - WARMUP) // 50)
+    # The switch reached the sim: the injector confirmed it, the sim's own diagnostics show the damage.
+    assert [f["fault"] for f in faults] == ["none", "actuator_damage"]
+    assert sim_status[0]["fault_active"] == "false" and sim_status[-1]["fault_active"] == "true"
+    assert json.loads(sim_status[-1]["actuator_scale"]) == [0.25, 0.25]
+
+    report = (out / "report.md").read_text()
+    assert "| warmup | 0 - 500 |" in report and "| dual | 500 - 1500 |" in report
+    row = next(line for line in report.splitlines() if line.startswith("| 1 | actuator_damage"))
+    switch_step = int(row.split("|")[3])
+    assert STEPS // 2 <= switch_step <= STEPS // 2 + 100  # switched after the episode that reached 750
+    assert "- episodes: 30, env steps: 1500" in report
+    assert "python -m winflow_ros.main_job --steps 1500" in report
+    assert (out / "learning_curve.png").read_bytes().startswith(b"\x89PNG")
+    assert json.loads((out / "run.json").read_text())["fault_step"] == STEPS // 2
+    assert {p.name for p in (out / "logs").iterdir()} == {"recorder.log", "sim.log", "fault_injector.log",
+                                                         "policy.log"}
+
+
+def test_launch_file_starts_the_four_nodes_with_existing_parameter_files() -> None:
+    """`launch` is not installable here: check the file parses and names real executables and files."""
+    import ast
+    import re
+
+    source = (REPO_ROOT / "launch" / "winflow.launch.py").read_text()
+    tree = ast.parse(source)
+    assert any(isinstance(n, ast.FunctionDef) and n.name == "generate_launch_description" for n in tree.body)
+    executables = set(re.findall(r'executable="(\w+)"', source))
+    console_scripts = set(re.findall(r'"(\w+) = [\w.]+:main"', (REPO_ROOT / "setup.py").read_text()))
+    assert executables == {"recorder", "sim_node", "fault_injector", "policy_node"} <= console_scripts
+    for name in re.findall(r'"(\w+\.yaml)"', source):
+        assert (REPO_ROOT / "config" / name).is_file(), name

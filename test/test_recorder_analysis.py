@@ -1,0 +1,236 @@
+"""Recorder (real rclpy publishers -> real rosbag2 files) and analysis (bag -> PNG + markdown, errors)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from ros_helpers import node_process, ros_env, stop_process, wait_until
+from winflow_ros import analysis
+from winflow_ros.recorder_node import DEFAULT_TOPICS
+
+REPO = Path(__file__).resolve().parents[1]
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+STRING = "std_msgs/msg/String"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _episode(index: int, ret: float, phase: str, wall_time: float | None = None) -> str:
+    """A learning/episode record as the policy node writes it (without wall_time: the bag time counts)."""
+    record = {"episode": index, "env_steps": 50 * index, "return": ret, "phase": phase,
+              "losses": {"flow_loss": 1.5, "retrieval_loss": None}, "buffer_size": 50 * index,
+              "sim_time": 1.02 * index}
+    return json.dumps(record if wall_time is None else {**record, "wall_time": wall_time})
+
+
+def _fault(name: str, wall_time: float, settings: dict | None = None) -> str:
+    return json.dumps({"fault": name, "settings": settings or {}, "sim_time": 0.0, "step": 0, "wall_time": wall_time})
+
+
+def write_bag(path: Path, storage: StoragePlugin, records: list[tuple[str, float, str]]) -> Path:
+    """A rosbag2 bag of String records (topic, wall time s, JSON), written with rosbags, not the recorder."""
+    writer = Writer(path, version=9, storage_plugin=storage)
+    writer.open()
+    connections = {}
+    for topic, stamp, text in records:
+        if topic not in connections:
+            connections[topic] = writer.add_connection(topic, STRING, typestore=TYPESTORE)
+        data = TYPESTORE.serialize_cdr(TYPESTORE.types[STRING](data=text), STRING)
+        writer.write(connections[topic], int(stamp * 1e9), data)
+    writer.close()
+    return path
+
+
+def designed_run() -> list[tuple[str, float, str]]:
+    """100 episodes, one per second: warm-up to ep 20 (-40), dual (-10); damage after ep 50 (-25 for 10
+    episodes, back to -10); reduced_rom after ep 80 (-30 to the end: never recovers)."""
+    t0 = 1000.0
+    records = [("/fault_events", t0, _fault("none", t0))]
+    for i in range(1, 101):
+        ret = -40.0 if i <= 20 else -25.0 if 50 < i <= 60 else -30.0 if i > 80 else -10.0
+        records.append(("/learning/episode", t0 + i, _episode(i, ret, "warmup" if i <= 20 else "dual")))
+        if i == 50:
+            records.append(("/fault_events", t0 + i + 0.5, _fault("actuator_damage", t0 + i + 0.5, {"scale": 0.25})))
+        if i == 80:
+            records.append(("/fault_events", t0 + i + 0.5, _fault("reduced_rom", t0 + i + 0.5)))
+    records.append(("/learning/episode", t0 + 100.5, "{not json"))
+    return records
+
+
+@pytest.mark.parametrize("storage", [StoragePlugin.MCAP, StoragePlugin.SQLITE3])
+def test_analysis_of_a_designed_run(tmp_path: Path, storage: StoragePlugin) -> None:
+    bag = write_bag(tmp_path / "bag", storage, designed_run())
+    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=10, tolerance=0.1)
+
+    assert summary.phases == [("warmup", 0, 1000), ("dual", 1000, 5000)]
+    damage, rom = summary.faults
+    assert (damage.event.fault, damage.env_steps) == ("actuator_damage", 2525)  # halfway between ep 50 and 51
+    assert damage.pre_mean == pytest.approx(-10.0) and damage.pre_count == 10
+    assert damage.post_first_mean == pytest.approx(-25.0)
+    # Window of 10 post-switch episodes clear of the -25 ones first at episode 70: 3500 - 2525 steps.
+    assert damage.steps_to_recover == 975
+    assert (rom.event.fault, rom.env_steps, rom.steps_to_recover) == ("reduced_rom", 4025, None)
+    assert rom.post_count == 20 and rom.segment_last_mean == pytest.approx(-30.0)
+    assert (summary.final_mean, summary.final_count) == (pytest.approx(-30.0), 20)
+
+    assert png.read_bytes().startswith(PNG_MAGIC) and png.stat().st_size > 10_000
+    text = report.read_text()
+    assert "| 1 | actuator_damage (scale=0.25) | 2525 | -10.00 ± 0.00 (n=10) | -25.00 | -10.00 | 975 |" in text
+    assert "| 2 | reduced_rom | 4025 | -10.00 ± 0.00 (n=10) | -30.00 | -30.00 | not recovered (20 episodes" in text
+    assert "skipped malformed records: 1" in text
+    assert "**-30.00 ± 0.00**" in text
+
+
+def test_a_fault_before_any_episode_has_no_baseline(tmp_path: Path) -> None:
+    records = [("/fault_events", 999.0, _fault("actuator_damage", 999.0))]
+    # cflownets pretrain episodes: G's data, not counted in env steps, left out of the curve.
+    records += [("/learning/episode", 990.0 + i, json.dumps({"episode": 0, "env_steps": 0, "return": -40.0,
+                                                             "phase": "pretrain"})) for i in range(5)]
+    records += [("/learning/episode", 1000.0 + i, _episode(i, -20.0, "dual")) for i in range(1, 31)]
+    run = analysis.read_bag(write_bag(tmp_path / "bag", StoragePlugin.MCAP, records))
+    assert (len(run.episodes), run.pretrain_episodes) == (30, 5)
+    (fault,) = analysis.summarize(run).faults
+    assert (fault.env_steps, fault.pre_mean, fault.steps_to_recover, fault.post_count) == (0, None, None, 30)
+    assert "n/a (no episode before the switch)" in analysis.markdown(run, analysis.summarize(run), "x.png")
+
+
+def _run_analyze(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "winflow_ros.analysis", *args], env=ros_env(),
+                          capture_output=True, text=True, timeout=60)
+
+
+def _assert_clean_error(result: subprocess.CompletedProcess, *fragments: str) -> None:
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr
+    assert result.stderr.startswith("analyze: error: ")
+    for fragment in fragments:
+        assert fragment in result.stderr
+
+
+def test_unrelated_corrupt_and_missing_bags_are_refused_clearly(tmp_path: Path) -> None:
+    unrelated = write_bag(tmp_path / "chatter", StoragePlugin.MCAP, [("/chatter", 1.0, "hello")])
+    _assert_clean_error(_run_analyze(str(unrelated)), "no learning/episode topic", "/chatter")
+
+    good = designed_run()
+    truncated = write_bag(tmp_path / "truncated", StoragePlugin.MCAP, good)
+    (mcap,) = truncated.glob("*.mcap")
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 3])
+    _assert_clean_error(_run_analyze(str(truncated)), str(truncated))
+
+    damaged = write_bag(tmp_path / "damaged", StoragePlugin.MCAP, good)  # intact ends, garbage inside
+    (mcap,) = damaged.glob("*.mcap")
+    data = bytearray(mcap.read_bytes())
+    data[len(data) // 3: len(data) // 3 + 400] = b"\xab" * 400
+    mcap.write_bytes(bytes(data))
+    _assert_clean_error(_run_analyze(str(damaged)), str(damaged))
+
+    garbage = write_bag(tmp_path / "garbage", StoragePlugin.SQLITE3, good)
+    (db3,) = garbage.glob("*.db3")
+    db3.write_bytes(b"this is not sqlite" * 100)
+    _assert_clean_error(_run_analyze(str(garbage)), str(garbage))
+
+    no_metadata = write_bag(tmp_path / "no_metadata", StoragePlugin.MCAP, good)
+    (no_metadata / "metadata.yaml").write_text("rosbag2_bagfile_information: [")
+    _assert_clean_error(_run_analyze(str(no_metadata)), "not a readable rosbag2 bag")
+
+    _assert_clean_error(_run_analyze(str(tmp_path / "nowhere")), "no such bag")
+    assert not list(tmp_path.glob("*.png")) and not list(tmp_path.glob("*.md"))
+
+
+def test_default_topics_match_the_recorder_parameter_file() -> None:
+    recorder_yaml = yaml.safe_load((REPO / "config" / "recorder.yaml").read_text())
+    assert recorder_yaml["recorder"]["ros__parameters"]["topics"] == DEFAULT_TOPICS
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_recorder_keeps_every_message_of_live_publishers(tmp_path: Path, storage: str) -> None:
+    """Publishers appear after the recorder; every message, and the transient-local state, is in the bag."""
+    import rclpy
+    from rclpy.qos import DurabilityPolicy, QoSProfile
+    from std_msgs.msg import Float64, String
+
+    bag = tmp_path / "bag"
+    rclpy.init()
+    node = rclpy.create_node("recorder_test_publisher")
+    try:
+        topics = ", ".join([*DEFAULT_TOPICS, "chatter"])  # chatter: not a known topic, found on the graph
+        with node_process("winflow_ros.recorder_node",
+                          ["--ros-args", "--params-file", str(REPO / "config" / "recorder.yaml"),
+                           "-p", f"output:={bag}", "-p", f"storage:={storage}", "-p", f"topics:=[{topics}]"],
+                          log_path=tmp_path / "recorder.log") as recorder:
+            spin = lambda: rclpy.spin_once(node, timeout_sec=0.05)  # noqa: E731
+            wait_until(lambda: "/learning/episode" in {
+                n for n, _ in _subscriptions_of(node, "recorder")}, 30, spin, "the recorder's subscriptions")
+            latched = QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            faults = node.create_publisher(String, "fault_events", latched)
+            phase = node.create_publisher(String, "learning/phase", latched)
+            episodes = node.create_publisher(String, "learning/episode", QoSProfile(depth=100))
+            returns = node.create_publisher(Float64, "learning/episode_return", QoSProfile(depth=100))
+            chatter = node.create_publisher(String, "chatter", QoSProfile(depth=100))
+            # Transient local: published before the recorder matched, still recorded.
+            faults.publish(String(data=_fault("none", time.time())))
+            phase.publish(String(data="dual"))
+            wait_until(lambda: all(p.get_subscription_count() >= 1
+                                   for p in (faults, phase, episodes, returns, chatter)),
+                       30, spin, "the recorder to match the publishers")
+            sent = [(i, -50.0 + i) for i in range(1, 41)]
+            for i, ret in sent:  # back to back, no sleeps
+                episodes.publish(String(data=_episode(i, ret, "dual", time.time())))
+                returns.publish(Float64(data=ret))
+                chatter.publish(String(data=f"chat {i}"))
+            faults.publish(String(data=_fault("actuator_damage", time.time())))
+            for _ in range(10):
+                spin()
+            assert stop_process(recorder) == 0
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()
+
+    metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert metadata["storage_identifier"] == storage
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in metadata["topics_with_message_count"]}
+    assert set(counts) == {"/" + t.lstrip("/") for t in DEFAULT_TOPICS} | {"/chatter"}
+    assert counts["/learning/episode"] == counts["/learning/episode_return"] == counts["/chatter"] == 40
+    assert counts["/fault_events"] == 2 and counts["/learning/phase"] == 1
+    with AnyReader([bag]) as reader:
+        connection = next(c for c in reader.connections if c.topic == "/learning/episode_return")
+        recorded = [reader.deserialize(raw, c.msgtype).data for c, _, raw in reader.messages([connection])]
+    assert recorded == [ret for _, ret in sent]
+
+    out = tmp_path / "report"
+    assert analysis.main([str(bag), "--out", str(out)]) == 0
+    report = (out / analysis.REPORT_MD).read_text()
+    assert "- episodes: 40, env steps: 2000" in report
+    assert "| 1 | actuator_damage | 2000 |" in report  # the switch came after the last episode
+    assert (out / analysis.CURVE_PNG).read_bytes().startswith(PNG_MAGIC)
+
+
+def _subscriptions_of(node, name: str) -> list[tuple[str, list[str]]]:
+    from rclpy.node import NodeNameNonExistentError
+
+    try:
+        return node.get_subscriber_names_and_types_by_node(name, "/")
+    except NodeNameNonExistentError:
+        return []
+
+
+def test_recorder_refuses_an_existing_bag_and_a_bad_storage(tmp_path: Path) -> None:
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    cases = [([f"output:={existing}"], "exists already"),
+             ([f"output:={tmp_path / 'new'}", "storage:=zip"], "storage must be one of")]
+    for parameters, reason in cases:
+        args = [item for p in parameters for item in ("-p", p)]
+        result = subprocess.run([sys.executable, "-m", "winflow_ros.recorder_node", "--ros-args", *args],
+                                env=ros_env(), capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2, result.stdout + result.stderr
+        assert reason in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "new").exists() and not any(existing.iterdir())

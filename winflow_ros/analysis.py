@@ -1,0 +1,407 @@
+"""Bag -> learning-curve PNG + markdown report (rosbags + matplotlib, no rclpy).
+
+Reads any rosbag2 bag (MCAP or sqlite3; the recorder's or one from `ros2 bag record`) holding
+`learning/episode` (std_msgs/String JSON, one per episode) and, if present, `fault_events`
+(std_msgs/String JSON, one per fault switch). Episodes and fault events are put on one time line
+by wall-clock time: a record's own `wall_time` (the policy and the fault injector stamp theirs when
+they publish), else the bag's receive time. Sim time is not used because it restarts when the sim
+does. A fault's env step is interpolated between the ends of the episodes around it.
+
+Recovery after a fault switch (docs/policy.md): with W = `window` episodes and pre-fault
+average P = mean return of the last W episodes that ended before the switch (after the previous
+switch), the arm has recovered at the first post-switch episode i at which the mean return of
+post-switch episodes i-W+1..i is >= P - tolerance * |P|. Steps to recover = env steps at the end of
+episode i minus env steps at the switch; 'not recovered' if that never happens before the next
+switch or the end of the bag. An episode counts as post-switch if it ended after the switch.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+EPISODE_TOPIC = "learning/episode"
+FAULT_TOPIC = "fault_events"
+STRING_TYPE = "std_msgs/msg/String"
+PHASE_COLOURS = {"pretrain": "#d9d9d9", "warmup": "#fde0c5", "dual": "#d4e8d4"}
+CURVE_PNG = "learning_curve.png"
+REPORT_MD = "report.md"
+
+
+class BagError(Exception):
+    """The bag cannot be read or holds no learning data; the message says why."""
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One `learning/episode` record; `time` is its wall-clock time (s)."""
+
+    index: int
+    env_steps: int
+    ret: float
+    phase: str
+    time: float
+    losses: dict[str, float] = field(default_factory=dict)
+    buffer_size: int | None = None
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    """One `fault_events` record; `time` is its wall-clock time (s)."""
+
+    fault: str
+    settings: dict
+    time: float
+    sim_time: float | None
+
+
+@dataclass(frozen=True)
+class RunLog:
+    """What a bag says about one training run."""
+
+    bag: Path
+    episodes: list[Episode]  # in time order; cflownets pretrain episodes are only counted
+    fault_events: list[FaultEvent]
+    skipped_records: int
+    pretrain_episodes: int = 0
+
+
+@dataclass(frozen=True)
+class FaultReport:
+    """Performance around one fault switch (returns are dense Reacher returns)."""
+
+    event: FaultEvent
+    env_steps: int
+    pre_mean: float | None
+    pre_std: float | None
+    pre_count: int
+    post_first_mean: float | None
+    segment_last_mean: float | None
+    post_count: int
+    steps_to_recover: int | None
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Everything the report states, computed from a RunLog."""
+
+    phases: list[tuple[str, int, int]]
+    faults: list[FaultReport]
+    final_mean: float
+    final_std: float
+    final_count: int
+    window: int
+    tolerance: float
+
+
+def _match(topic: str, name: str) -> bool:
+    """True for `/name` and for `name` under any namespace (`/ns/name`)."""
+    return topic == f"/{name}" or topic.endswith(f"/{name}")
+
+
+def read_bag(bag: Path) -> RunLog:
+    """Episode records and fault events of a bag; BagError if it is unreadable or has no episodes."""
+    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.rosbag2 import ReaderError
+    from rosbags.typesys import Stores, get_typestore
+
+    bag = Path(bag)
+    if not bag.exists():
+        raise BagError(f"{bag}: no such bag")
+    episodes: list[Episode] = []
+    events: list[FaultEvent] = []
+    skipped = 0
+    try:
+        with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+            topics = sorted({c.topic for c in reader.connections})
+            episode_conns = [c for c in reader.connections if _match(c.topic, EPISODE_TOPIC)]
+            if not episode_conns:
+                raise BagError(f"{bag}: no {EPISODE_TOPIC} topic, so no learning curve (topics: {topics})")
+            if len({c.topic for c in episode_conns}) > 1:
+                raise BagError(f"{bag}: several {EPISODE_TOPIC} topics {sorted({c.topic for c in episode_conns})}")
+            fault_conns = [c for c in reader.connections if _match(c.topic, FAULT_TOPIC)]
+            for conn in episode_conns + fault_conns:
+                if conn.msgtype != STRING_TYPE:
+                    raise BagError(f"{bag}: {conn.topic} has type {conn.msgtype}, expected {STRING_TYPE}")
+            for conn, timestamp, raw in reader.messages(connections=episode_conns + fault_conns):
+                text = reader.deserialize(raw, conn.msgtype).data
+                receive_time = timestamp * 1e-9
+                parse = _episode if conn in episode_conns else _fault_event
+                record = parse(text, receive_time)
+                if record is None:
+                    skipped += 1
+                elif isinstance(record, Episode):
+                    episodes.append(record)
+                else:
+                    events.append(record)
+    except BagError:
+        raise
+    except (AnyReaderError, ReaderError) as error:
+        raise BagError(f"{bag}: not a readable rosbag2 bag: {error}") from None
+    except Exception as error:  # noqa: BLE001 - a damaged storage file fails deep in sqlite/mcap code
+        raise BagError(f"{bag}: damaged bag ({type(error).__name__}: {error})") from None
+    # cflownets pretrain episodes are data for G only and not counted in env steps (the curve starts at 0).
+    trained = sorted((e for e in episodes if e.phase != "pretrain"), key=lambda e: e.time)
+    if not trained:
+        raise BagError(f"{bag}: {EPISODE_TOPIC} holds no valid episode records beyond pretraining "
+                       f"({len(episodes)} pretrain, {skipped} malformed)")
+    events.sort(key=lambda e: e.time)
+    return RunLog(bag=bag, episodes=trained, fault_events=events, skipped_records=skipped,
+                  pretrain_episodes=len(episodes) - len(trained))
+
+
+def _json_object(text: str) -> dict | None:
+    try:
+        value = json.loads(text)
+    except (json.JSONDecodeError, TypeError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
+def _finite(value: object) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return None
+    return float(value)
+
+
+def _episode(text: str, receive_time: float) -> Episode | None:
+    """An Episode from its JSON, or None if a required field is missing or not a finite number."""
+    record = _json_object(text)
+    if record is None:
+        return None
+    steps, ret = _finite(record.get("env_steps")), _finite(record.get("return"))
+    if steps is None or ret is None:
+        return None
+    losses = record.get("losses") if isinstance(record.get("losses"), dict) else {}
+    wall = _finite(record.get("wall_time"))
+    return Episode(index=int(record.get("episode", -1)), env_steps=int(steps), ret=ret,
+                   phase=str(record.get("phase", "unknown")), time=wall if wall is not None else receive_time,
+                   losses={k: v for k, v in losses.items() if _finite(v) is not None},
+                   buffer_size=record.get("buffer_size"))
+
+
+def _fault_event(text: str, receive_time: float) -> FaultEvent | None:
+    record = _json_object(text)
+    if record is None or not isinstance(record.get("fault"), str):
+        return None
+    wall = _finite(record.get("wall_time"))
+    settings = record.get("settings") if isinstance(record.get("settings"), dict) else {}
+    return FaultEvent(fault=record["fault"], settings=settings, time=wall if wall is not None else receive_time,
+                      sim_time=_finite(record.get("sim_time")))
+
+
+def fault_switches(events: list[FaultEvent]) -> list[FaultEvent]:
+    """Events that change the fault (name or settings); the arm starts with no fault."""
+    switches, current = [], ("none", {})
+    for event in events:
+        state = (event.fault, event.settings if event.fault != "none" else {})
+        if state != current:
+            switches.append(event)
+            current = state
+    return switches
+
+
+def env_steps_at(time: float, episodes: list[Episode]) -> int:
+    """Env steps at a wall-clock time, interpolated between the ends of the episodes around it (0 before the first)."""
+    times = [e.time for e in episodes]
+    steps = [e.env_steps for e in episodes]
+    return int(round(float(np.interp(time, times, steps, left=0.0))))
+
+
+def phase_spans(episodes: list[Episode]) -> list[tuple[str, int, int]]:
+    """(phase, first env step, last env step) for each run of consecutive episodes in one phase."""
+    spans: list[tuple[str, int, int]] = []
+    start = 0
+    for i, episode in enumerate(episodes):
+        if i + 1 == len(episodes) or episodes[i + 1].phase != episode.phase:
+            spans.append((episode.phase, start, episode.env_steps))
+            start = episode.env_steps
+    return spans
+
+
+def _moving_average(values: np.ndarray, window: int) -> np.ndarray:
+    return np.convolve(values, np.ones(window) / window, mode="valid")
+
+
+def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episodes: int = 20) -> Summary:
+    """Phases, per-fault before/after/recovery figures and final performance of a run."""
+    if window < 1 or final_episodes < 1 or not tolerance >= 0:
+        raise ValueError(f"window ({window}) and final_episodes ({final_episodes}) must be >= 1, "
+                         f"tolerance ({tolerance}) >= 0")
+    episodes = run.episodes
+    times = np.array([e.time for e in episodes])
+    returns = np.array([e.ret for e in episodes])
+    switches = fault_switches(run.fault_events)
+    reports = []
+    for k, event in enumerate(switches):
+        segment_start = switches[k - 1].time if k else -math.inf
+        segment_end = switches[k + 1].time if k + 1 < len(switches) else math.inf
+        pre = returns[(times > segment_start) & (times <= event.time)][-window:]
+        post_mask = (times > event.time) & (times <= segment_end)
+        post, post_steps = returns[post_mask], np.array([e.env_steps for e in episodes])[post_mask]
+        switch_steps = env_steps_at(event.time, episodes)
+        pre_mean = float(pre.mean()) if len(pre) else None
+        steps_to_recover = None
+        if pre_mean is not None and len(post) >= window:
+            recovered = np.nonzero(_moving_average(post, window) >= pre_mean - tolerance * abs(pre_mean))[0]
+            if len(recovered):
+                steps_to_recover = int(post_steps[recovered[0] + window - 1]) - switch_steps
+        reports.append(FaultReport(
+            event=event, env_steps=switch_steps, pre_mean=pre_mean,
+            pre_std=float(pre.std()) if len(pre) else None, pre_count=len(pre),
+            post_first_mean=float(post[:window].mean()) if len(post) else None,
+            segment_last_mean=float(post[-window:].mean()) if len(post) else None,
+            post_count=len(post), steps_to_recover=steps_to_recover))
+    final = returns[-final_episodes:]
+    return Summary(phases=phase_spans(episodes), faults=reports, final_mean=float(final.mean()),
+                   final_std=float(final.std()), final_count=len(final), window=window, tolerance=tolerance)
+
+
+def _fault_label(event: FaultEvent) -> str:
+    """`actuator_damage (scale=0.25, actuators=[0, 1])`: the settings under their short names."""
+    settings = ", ".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in event.settings.items())
+    return event.fault + (f" ({settings})" if settings and event.fault != "none" else "")
+
+
+def plot(run: RunLog, summary: Summary, path: Path) -> None:
+    """Episode return over env steps, phases shaded, each fault switch a labelled vertical line."""
+    from matplotlib.figure import Figure
+
+    steps = np.array([e.env_steps for e in run.episodes])
+    returns = np.array([e.ret for e in run.episodes])
+    figure = Figure(figsize=(10, 5), dpi=110)
+    axes = figure.add_subplot()
+    shaded = set()
+    for phase, start, end in summary.phases:
+        axes.axvspan(start, end, color=PHASE_COLOURS.get(phase, "#eeeeee"), alpha=0.8, lw=0,
+                     label=None if phase in shaded else f"phase: {phase}")
+        shaded.add(phase)
+    axes.plot(steps, returns, ".", color="#7f7f7f", ms=3, alpha=0.6, label="episode return")
+    if len(returns) >= summary.window:
+        axes.plot(steps[summary.window - 1:], _moving_average(returns, summary.window), color="#1f4e9c", lw=1.8,
+                  label=f"moving average ({summary.window} episodes)")
+    for report in summary.faults:
+        axes.axvline(report.env_steps, color="#c0392b", lw=1.5, ls="--")
+        axes.annotate(f"fault: {report.event.fault}", (report.env_steps, 1.0),
+                      xycoords=("data", "axes fraction"), xytext=(-3, -4), textcoords="offset points",
+                      rotation=90, va="top", ha="right",
+                      fontsize=8, color="#c0392b")
+    axes.set_xlabel("env steps")
+    axes.set_ylabel("episode return (dense Reacher-v5)")
+    axes.set_title(f"Learning curve: {run.bag.resolve().parent.name}/{run.bag.name}")
+    axes.grid(alpha=0.3)
+    axes.legend(loc="lower right", fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path)
+
+
+def _number(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
+
+
+def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
+    """The report: run size, phases, one row per fault switch, final performance, definitions."""
+    last = run.episodes[-1]
+    lines = [
+        f"# WINFlowNets run report: `{run.bag.resolve().parent.name}/{run.bag.name}`",
+        "",
+        f"![learning curve]({png_name})",
+        "",
+        f"- bag: `{run.bag}`",
+        f"- episodes: {len(run.episodes)}, env steps: {last.env_steps}"
+        + (f", pretrain episodes (G's data, not counted): {run.pretrain_episodes}" if run.pretrain_episodes else "")
+        + (f", skipped malformed records: {run.skipped_records}" if run.skipped_records else ""),
+        f"- fault events in bag: {len(run.fault_events)}, fault switches: {len(summary.faults)}",
+        "",
+        "## Phases",
+        "",
+        "| phase | env steps |",
+        "| --- | --- |",
+        *[f"| {phase} | {start} - {end} |" for phase, start, end in summary.phases],
+        "",
+        "## Fault switches",
+        "",
+    ]
+    if summary.faults:
+        lines += [
+            f"| # | fault | env step | return before (last {summary.window} ep., mean ± std) "
+            f"| return after (first {summary.window} ep.) | return at segment end (last {summary.window} ep.) "
+            "| steps to recover |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for k, r in enumerate(summary.faults, 1):
+            before = "n/a" if r.pre_mean is None else f"{r.pre_mean:.2f} ± {r.pre_std:.2f} (n={r.pre_count})"
+            if r.steps_to_recover is not None:
+                recover = str(r.steps_to_recover)
+            elif r.pre_mean is None:
+                recover = "n/a (no episode before the switch)"
+            else:
+                recover = f"not recovered ({r.post_count} episodes after the switch)"
+            lines.append(f"| {k} | {_fault_label(r.event)} | {r.env_steps} | {before} | "
+                         f"{_number(r.post_first_mean)} | {_number(r.segment_last_mean)} | {recover} |")
+    else:
+        lines.append("No fault switch in this bag.")
+    lines += [
+        "",
+        "## Final performance",
+        "",
+        f"Mean return of the last {summary.final_count} training episodes: "
+        f"**{summary.final_mean:.2f} ± {summary.final_std:.2f}** (std), phase `{last.phase}`"
+        + (", last losses: " + ", ".join(f"{k}={v:.4g}" for k, v in sorted(last.losses.items()))
+           if last.losses else "") + ".",
+        "",
+        "Returns are dense Reacher-v5 returns of training episodes (the stochastic policy, as it acted).",
+        "",
+        "## Definitions",
+        "",
+        f"Recovery: with W = {summary.window} episodes and P = mean return of the last W episodes that ended "
+        "before the switch (since the previous switch), the arm has recovered at the first post-switch episode "
+        f"at which the mean return of the last W post-switch episodes is >= P - {summary.tolerance:g} × |P|. "
+        "Steps to recover = env steps at the end of that episode minus env steps at the switch (so at least "
+        "W episodes); 'not recovered' if it does not happen before the next switch or the end of the bag.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def analyze(bag: Path, out_dir: Path, window: int = 10, tolerance: float = 0.1,
+            final_episodes: int = 20) -> tuple[Path, Path, Summary]:
+    """Read the bag, write the PNG and the markdown report into out_dir; returns their paths."""
+    run = read_bag(Path(bag))
+    summary = summarize(run, window=window, tolerance=tolerance, final_episodes=final_episodes)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    png, report = out_dir / CURVE_PNG, out_dir / REPORT_MD
+    plot(run, summary, png)
+    report.write_text(markdown(run, summary, png.name))
+    return png, report, summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="analyze", description=__doc__.split("\n\n")[0])
+    parser.add_argument("bag", type=Path, help="rosbag2 bag directory")
+    parser.add_argument("--out", type=Path, help="output directory (default: the bag's parent directory)")
+    parser.add_argument("--window", type=int, default=10, help="episodes in the recovery moving average")
+    parser.add_argument("--tolerance", type=float, default=0.1,
+                        help="recovered when within this fraction of |pre-fault average|")
+    parser.add_argument("--final-episodes", type=int, default=20, help="episodes in the final performance")
+    args = parser.parse_args(argv)
+    try:
+        png, report, summary = analyze(args.bag, args.out or args.bag.resolve().parent, args.window,
+                                       args.tolerance, args.final_episodes)
+    except (BagError, ValueError) as error:
+        print(f"analyze: error: {error}", file=sys.stderr)
+        return 2
+    print(f"wrote {png} and {report}")
+    print(f"final performance: {summary.final_mean:.2f} ± {summary.final_std:.2f} "
+          f"(last {summary.final_count} episodes); fault switches: {len(summary.faults)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

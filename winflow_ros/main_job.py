@@ -1,0 +1,373 @@
+"""The main job: one online WINFlowNets run on the simulated arm with a fault switch, then its report.
+
+    python -m winflow_ros.main_job --steps 8000 --fault actuator_damage --out runs/demo
+
+Starts the recorder first, then the sim (lockstep), the fault injector and the policy, each as its
+own process with the config/ parameter files (`--ros-args --params-file`), all on this job's
+ROS_DOMAIN_ID with discovery on localhost. The sim stays paused until the recorder has matched
+every publisher, so the bag holds the run from its first message. The policy trains online
+(warm-up, then dual training); at `--fault-at` of the budget the job switches the fault through the
+fault injector's parameter service (as `ros2 param set` does). At `--steps` env steps it saves the
+agent, stops every process (SIGINT, wait, SIGKILL) and writes the report from the bag. Output:
+<out>/bag (rosbag2, MCAP), <out>/learning_curve.png, <out>/report.md, <out>/logs/*.log,
+<out>/run.json (the command and every node command line) and <out>/checkpoints/winflow_policy.ckpt
+(the final agent; periodic ones on the way). docs/policy.md has the details.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import IO
+
+import rclpy
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
+
+from sim_bridge.faults import FAULT_NAMES
+from winflow_ros.analysis import BagError, analyze
+from winflow_ros.flownets.config import VARIANTS
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = "winflow_ros"
+STOP_TIMEOUT = 15.0  # s for a process to exit after SIGINT before it is killed
+START_TIMEOUT = 60.0  # s for a process to show up on the graph
+CHECKPOINT_EVERY = 100  # episodes between the policy's periodic checkpoints (5000 env steps)
+STALL_TIMEOUT = 180.0  # s without a finished episode before the run counts as stuck
+PROGRESS_PERIOD = 10.0  # s between two progress lines at most
+
+
+class RunError(RuntimeError):
+    """The run cannot go on; the message says which part failed."""
+
+
+def config_dir() -> Path:
+    """config/ of the source tree, or of the installed package (share/winflow_ros/config)."""
+    source = REPO_ROOT / "config"
+    if source.is_dir():
+        return source
+    from ament_index_python.packages import get_package_share_directory
+
+    return Path(get_package_share_directory(PACKAGE)) / "config"
+
+
+def default_warmup(steps: int) -> int:
+    """A fifth of the budget in whole episodes (50 steps): the paper's 10k warm-up at 50k steps."""
+    return max(50, round(steps * 0.2 / 50) * 50)
+
+
+@dataclass
+class Child:
+    """One node process, in its own process group, its output in a log file."""
+
+    name: str
+    command: list[str]
+    log_path: Path
+    process: subprocess.Popen = field(init=False)
+    _log: IO[bytes] = field(init=False)
+
+    def start(self, env: dict[str, str]) -> None:
+        self._log = open(self.log_path, "wb")
+        self.process = subprocess.Popen(self.command, env=env, stdout=self._log, stderr=subprocess.STDOUT,
+                                        start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def stop(self) -> int:
+        """SIGINT (a clean rclpy shutdown), SIGKILL if it does not exit within STOP_TIMEOUT; the exit code."""
+        if self.alive():
+            os.killpg(self.process.pid, signal.SIGINT)
+            try:
+                self.process.wait(timeout=STOP_TIMEOUT)
+            except subprocess.TimeoutExpired:
+                print(f"[main_job] {self.name} did not stop on SIGINT within {STOP_TIMEOUT:.0f} s; killing it")
+                os.killpg(self.process.pid, signal.SIGKILL)
+                self.process.wait(timeout=STOP_TIMEOUT)
+        self._log.close()
+        return self.process.returncode
+
+    def log_tail(self, lines: int = 15) -> str:
+        self._log.flush()
+        return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+
+
+def node_command(module: str, params_file: Path, overrides: dict[str, object]) -> list[str]:
+    """`python -m module --ros-args --params-file FILE -p name:=value ...`."""
+    command = [sys.executable, "-m", module, "--ros-args", "--params-file", str(params_file)]
+    for name, value in overrides.items():
+        command += ["-p", f"{name}:={value}"]
+    return command
+
+
+def run_environment(domain_id: int) -> dict[str, str]:
+    """This job's environment for itself and every child: own domain, discovery on localhost only."""
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+class Monitor:
+    """The job's own ROS node: follows learning/episode and fault_events, sets the fault, checks the graph."""
+
+    def __init__(self) -> None:
+        self.node = rclpy.create_node("winflow_main_job")
+        self.episodes: list[dict] = []
+        self.fault_events: list[dict] = []
+        self.node.create_subscription(String, "learning/episode", self._on_episode, 100)
+        self.node.create_subscription(String, "fault_events", lambda m: self.fault_events.append(json.loads(m.data)),
+                                      QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self._set_parameters = self.node.create_client(SetParameters, "/fault_injector/set_parameters")
+        self._pause = self.node.create_client(SetBool, "/reacher_sim/pause")
+        self._matched = self.node.create_client(Trigger, "/recorder/matched_publishers")
+        self._save = self.node.create_client(Trigger, "/winflow_policy/save_checkpoint")
+
+    def _on_episode(self, msg) -> None:
+        self.episodes.append(json.loads(msg.data))
+
+    def spin(self, seconds: float) -> None:
+        rclpy.spin_once(self.node, timeout_sec=seconds)
+
+    def service_ready(self, service: str) -> bool:
+        return any(name == service for name, _ in self.node.get_service_names_and_types())
+
+    def _call(self, client, request, timeout: float = 10.0):
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise RunError(f"{client.srv_name} is not available")
+        future = client.call_async(request)
+        rclpy.spin_until_future_complete(self.node, future, timeout_sec=timeout)
+        if future.result() is None:
+            raise RunError(f"{client.srv_name} did not answer")
+        return future.result()
+
+    def set_fault(self, fault: str) -> None:
+        """What `ros2 param set /fault_injector fault <fault>` does; RunError if refused."""
+        request = SetParameters.Request(parameters=[Parameter("fault", value=fault).to_parameter_msg()])
+        result = self._call(self._set_parameters, request).results[0]
+        if not result.successful:
+            raise RunError(f"the fault injector refused fault {fault!r}: {result.reason}")
+
+    def pause_sim(self, paused: bool) -> None:
+        if not self._call(self._pause, SetBool.Request(data=paused)).success:
+            raise RunError(f"the sim refused pause={paused}")
+
+    def save_checkpoint(self) -> str:
+        """The policy's ~/save_checkpoint; its answer (RunError if it failed)."""
+        response = self._call(self._save, Trigger.Request(), timeout=60.0)
+        if not response.success:
+            raise RunError(f"the policy did not save its checkpoint: {response.message}")
+        return response.message
+
+    def recorder_hears_everyone(self) -> bool:
+        """True once the recorder has matched, on every topic it records, each publisher this node sees."""
+        matched = json.loads(self._call(self._matched, Trigger.Request()).message)
+        return all(count >= self.node.count_publishers(topic) for topic, count in matched.items())
+
+    def close(self) -> None:
+        self.node.destroy_node()
+
+
+def wait_for(what: str, predicate, monitor: Monitor, children: list[Child], timeout: float = START_TIMEOUT) -> None:
+    """Spin until predicate() holds; RunError if a child dies or time runs out."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        for child in children:
+            if not child.alive():
+                raise RunError(f"{child.name} exited with code {child.process.returncode} while waiting for {what}:\n"
+                               f"{child.log_tail()}")
+        if time.monotonic() > deadline:
+            raise RunError(f"timed out after {timeout:.0f} s waiting for {what}")
+        monitor.spin(0.1)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m winflow_ros.main_job", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=8000, help="env steps of the run (default 8000)")
+    parser.add_argument("--warmup-steps", type=int, help="warm-up env steps (default: a fifth of --steps)")
+    parser.add_argument("--fault", choices=FAULT_NAMES, default="actuator_damage",
+                        help="fault switched on at --fault-at (settings from config/fault_injector.yaml); "
+                             "none: no switch")
+    parser.add_argument("--fault-at", type=float, default=0.5, help="fraction of --steps at which the fault switches")
+    parser.add_argument("--variant", choices=VARIANTS, default="winflownets")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the policy and the sim")
+    parser.add_argument("--out", type=Path, help="output directory (default: runs/<date_time>)")
+    parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of this run (default: 201 + pid %% 30)")
+    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage")
+    args = parser.parse_args(argv)
+    if args.steps < 50:
+        parser.error("--steps must be at least one episode (50)")
+    if not 0.0 < args.fault_at < 1.0:
+        parser.error("--fault-at must lie in (0, 1)")
+    if args.warmup_steps is None:
+        args.warmup_steps = default_warmup(args.steps)
+    if args.warmup_steps < 0:
+        parser.error("--warmup-steps must be >= 0")
+    if args.domain_id is None:
+        args.domain_id = 201 + os.getpid() % 30
+    if not 0 <= args.domain_id <= 232:
+        parser.error("--domain-id must lie in 0..232")
+    args.out = args.out or Path("runs") / datetime.now().strftime("%Y%m%d_%H%M%S")
+    return args
+
+
+def _progress(episode: dict, steps: int, started: float) -> str:
+    elapsed = time.monotonic() - started
+    rate = episode["env_steps"] / elapsed if elapsed > 0 else 0.0
+    eta = (steps - episode["env_steps"]) / rate if rate > 0 else float("nan")
+    losses = " ".join(f"{k} {v:.3g}" for k, v in episode["losses"].items() if v is not None and k.endswith("loss"))
+    return (f"[main_job] {episode['env_steps']}/{steps} env steps | episode {episode['episode']} | "
+            f"phase {episode['phase']} | return {episode['return']:.2f} | {losses} | "
+            f"{rate:.0f} steps/s | eta {eta:.0f} s")
+
+
+def run(args: argparse.Namespace) -> int:
+    """The whole job; 0 when the run and its report are complete."""
+    out = args.out.resolve()
+    bag = out / "bag"
+    if bag.exists():
+        print(f"[main_job] error: {bag} exists; choose a new --out", file=sys.stderr)
+        return 2
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    env = run_environment(args.domain_id)
+    # rclpy.init() reads these: this job's own node joins the run's graph only.
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    configs = config_dir()
+    fault_step = round(args.steps * args.fault_at) if args.fault != "none" else None
+    children = {
+        "recorder": Child("recorder", node_command("winflow_ros.recorder_node", configs / "recorder.yaml",
+                                                   {"output": bag, "storage": args.storage}), logs / "recorder.log"),
+        "sim": Child("sim", node_command("sim_bridge.sim_node", configs / "sim.yaml",
+                                         {"mode": "lockstep", "seed": args.seed}), logs / "sim.log"),
+        "fault_injector": Child("fault_injector", node_command("winflow_ros.fault_injector_node",
+                                                               configs / "fault_injector.yaml", {}),
+                                logs / "fault_injector.log"),
+        "policy": Child("policy", node_command("winflow_ros.policy_node", configs / "policy.yaml", {
+            "mode": "lockstep", "variant": args.variant, "seed": args.seed, "warmup_steps": args.warmup_steps,
+            "checkpoint_dir": out / "checkpoints", "checkpoint_every_episodes": CHECKPOINT_EVERY}),
+                        logs / "policy.log"),
+    }
+    (out / "run.json").write_text(json.dumps({
+        "command": shlex.join([sys.executable, "-m", "winflow_ros.main_job", *sys.argv[1:]]),
+        "steps": args.steps, "warmup_steps": args.warmup_steps, "fault": args.fault, "fault_at": args.fault_at,
+        "fault_step": fault_step, "variant": args.variant, "seed": args.seed, "domain_id": args.domain_id,
+        "nodes": {name: shlex.join(child.command) for name, child in children.items()},
+    }, indent=2))
+    print(f"[main_job] ROS_DOMAIN_ID={args.domain_id}, output {out}; {args.steps} env steps, warm-up "
+          f"{args.warmup_steps}, variant {args.variant}, "
+          + (f"fault {args.fault} at {fault_step} env steps" if fault_step is not None else "no fault"))
+
+    # Ctrl-C stays a KeyboardInterrupt here (the nodes are stopped in order, the report still written).
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    monitor = Monitor()
+    started: list[Child] = []
+    status = 0
+    try:
+        recorder = children["recorder"]
+        recorder.start(env)
+        started.append(recorder)
+        # Its service comes up after its subscriptions: then it is ready to record.
+        wait_for("the recorder", lambda: monitor.service_ready("/recorder/matched_publishers"), monitor, started)
+        print(f"[main_job] recorder is up, writing {bag}")
+        for name in ("sim", "fault_injector"):
+            children[name].start(env)
+            started.append(children[name])
+        wait_for("the sim and the fault injector", lambda: monitor.service_ready("/reacher_sim/pause")
+                 and monitor.service_ready("/fault_injector/set_parameters"), monitor, started)
+        # The paused sim holds the run until the recorder has matched every publisher of it.
+        monitor.pause_sim(True)
+        children["policy"].start(env)
+        started.append(children["policy"])
+        wait_for("the policy", lambda: monitor.node.count_publishers("/learning/episode") > 0, monitor, started)
+        wait_for("the recorder to hear every node", monitor.recorder_hears_everyone, monitor, started)
+        monitor.pause_sim(False)
+        print("[main_job] sim, fault injector and policy started, the recorder hears them all; training")
+        status = train(args, monitor, started, fault_step)
+        print(f"[main_job] policy: {monitor.save_checkpoint()}")
+    except RunError as error:
+        print(f"[main_job] error: {error}", file=sys.stderr)
+        status = 1
+    except KeyboardInterrupt:
+        print("[main_job] interrupted: stopping the nodes, reporting what was recorded")
+        status = 130
+    finally:
+        for child in reversed(started):  # policy first, recorder last, so the bag holds everything
+            code = child.stop()
+            print(f"[main_job] stopped {child.name} (exit code {code})")
+        monitor.close()
+        rclpy.try_shutdown()
+    if not bag.exists():
+        return status or 1
+    try:
+        png, report, summary = analyze(bag, out)
+    except BagError as error:
+        print(f"[main_job] error: no report: {error}", file=sys.stderr)
+        return status or 1
+    with open(report, "a") as stream:
+        stream.write(f"\n## Run\n\n```\n{json.loads((out / 'run.json').read_text())['command']}\n```\n\n"
+                     f"Node processes and their parameters: `run.json`; logs: `logs/`.\n")
+    print(f"[main_job] report {report}, learning curve {png}")
+    for fault in summary.faults:
+        recovered = ("not recovered" if fault.steps_to_recover is None
+                     else f"recovered in {fault.steps_to_recover} steps")
+        print(f"[main_job] fault {fault.event.fault} at {fault.env_steps} steps: {recovered}")
+    print(f"[main_job] final performance {summary.final_mean:.2f} ± {summary.final_std:.2f} "
+          f"(last {summary.final_count} episodes)")
+    return status
+
+
+def train(args: argparse.Namespace, monitor: Monitor, children: list[Child], fault_step: int | None) -> int:
+    """Follow the policy's episodes; switch the fault at fault_step; return once --steps are done."""
+    started = last_progress = last_episode_time = time.monotonic()
+    switched = confirmed = False
+    seen = 0
+    while True:
+        monitor.spin(0.1)
+        now = time.monotonic()
+        for child in children:
+            if not child.alive():
+                raise RunError(f"{child.name} exited with code {child.process.returncode}:\n{child.log_tail()}")
+        if switched and not confirmed and any(e["fault"] == args.fault for e in monitor.fault_events):
+            confirmed = True
+            event = next(e for e in monitor.fault_events if e["fault"] == args.fault)
+            print(f"[main_job] fault_events: {args.fault!r} applied at sim time {event['sim_time']}")
+        if len(monitor.episodes) > seen:
+            seen, last_episode_time = len(monitor.episodes), now
+            latest = monitor.episodes[-1]
+            done = latest["env_steps"] >= args.steps
+            if seen % 10 == 0 or now - last_progress > PROGRESS_PERIOD or done:
+                print(_progress(latest, args.steps, started), flush=True)
+                last_progress = now
+            if fault_step is not None and not switched and latest["env_steps"] >= fault_step:
+                monitor.set_fault(args.fault)
+                switched = True
+                print(f"[main_job] fault {args.fault!r} switched on at {latest['env_steps']} env steps")
+            if done:
+                if switched and not confirmed:
+                    raise RunError(f"the switch to {args.fault!r} never appeared on fault_events")
+                return 0
+        elif now - last_episode_time > STALL_TIMEOUT:
+            raise RunError(f"no episode finished for {STALL_TIMEOUT:.0f} s; policy log:\n{children[-1].log_tail()}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

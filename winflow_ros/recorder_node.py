@@ -1,0 +1,207 @@
+"""Recorder node: writes rosbag2 bags (MCAP or sqlite3) of chosen topics with the rosbags library.
+
+Works where `ros2 bag` is not installed; `ros2 bag info/play` read the files it writes. Messages
+are stored as the raw CDR bytes rclpy received (no re-serialisation). Subscriptions for the
+project's known topics are created at start-up with the QoS their publishers offer (transient
+local for `fault_events` and `learning/phase`); other topics in `topics` are subscribed as soon as
+the graph shows their type. `~/matched_publishers` says how many publishers each subscription has
+matched, so a launcher can hold a run until the recorder hears every node. On SIGINT/SIGTERM the
+recorder first writes what is still queued, then closes the bag (metadata.yaml), so it is valid.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import signal
+import time
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+from rosbags.typesys import Stores, get_typestore
+from std_srvs.srv import Trigger
+
+NODE_NAME = "recorder"
+STORAGE_PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+BAG_VERSION = 9  # rosbag2 metadata version written by ROS 2 Jazzy
+QUEUE_DEPTH = 1000  # messages a subscription holds while the recorder catches up (a few s of a run)
+DRAIN_TIMEOUT = 10.0  # s: at most this long writing queued messages after a stop signal
+DRAIN_QUIET = 0.3  # s without a message after which the queues count as drained
+
+
+@dataclass(frozen=True)
+class KnownTopic:
+    """Type and publisher QoS of a topic of this project (docs/architecture.md, Messages)."""
+
+    msgtype: str
+    transient_local: bool = False
+    best_effort: bool = False
+    depth: int = QUEUE_DEPTH
+
+
+KNOWN_TOPICS: dict[str, KnownTopic] = {
+    "joint_states": KnownTopic("sensor_msgs/msg/JointState"),
+    "target": KnownTopic("geometry_msgs/msg/PointStamped"),
+    "fingertip": KnownTopic("geometry_msgs/msg/PointStamped"),
+    # Best effort matches both reliable and best-effort /clock publishers.
+    "clock": KnownTopic("rosgraph_msgs/msg/Clock", best_effort=True),
+    "joint_commands": KnownTopic("std_msgs/msg/Float64MultiArray"),
+    "fault_events": KnownTopic("std_msgs/msg/String", transient_local=True),
+    "learning/episode": KnownTopic("std_msgs/msg/String"),
+    "learning/episode_return": KnownTopic("std_msgs/msg/Float64"),
+    "learning/phase": KnownTopic("std_msgs/msg/String", transient_local=True),
+    "diagnostics": KnownTopic("diagnostic_msgs/msg/DiagnosticArray"),
+}
+
+DEFAULT_TOPICS = ["joint_states", "target", "fingertip", "/clock", "joint_commands", "fault_events",
+                  "learning/episode", "learning/episode_return", "learning/phase", "diagnostics"]
+
+
+def message_class(msgtype: str) -> type:
+    """Import the rclpy message class for a ROS type name like 'std_msgs/msg/String'."""
+    package, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{package}.{kind}"), name)
+
+
+def _bag_qos(qos: QoSProfile) -> Qos:
+    """The rosbags description of an rclpy QoS profile, stored as the topic's offered QoS."""
+    zero = QosTime(sec=0, nsec=0)
+    return Qos(
+        history=QosHistory.KEEP_LAST if qos.history == HistoryPolicy.KEEP_LAST else QosHistory.KEEP_ALL,
+        depth=qos.depth,
+        reliability=(QosReliability.BEST_EFFORT if qos.reliability == ReliabilityPolicy.BEST_EFFORT
+                     else QosReliability.RELIABLE),
+        durability=(QosDurability.TRANSIENT_LOCAL if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                    else QosDurability.VOLATILE),
+        deadline=zero, lifespan=zero, liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=zero,
+        avoid_ros_namespace_conventions=False)
+
+
+class Recorder(Node):
+    """Subscribes the chosen topics (raw CDR) and appends every message to one rosbag2 bag."""
+
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        topics = self.declare_parameter("topics", DEFAULT_TOPICS, ParameterDescriptor(
+            read_only=True, description="topics to record (relative names resolve in the node's namespace)"))
+        output = self.declare_parameter("output", "", ParameterDescriptor(
+            read_only=True, description="bag directory to create (must not exist); empty: ./winflow_bag_<time>"))
+        storage = self.declare_parameter("storage", "mcap", ParameterDescriptor(
+            read_only=True, description="rosbag2 storage plugin: mcap or sqlite3"))
+        storage_name = storage.value
+        if storage_name not in STORAGE_PLUGINS:
+            raise ValueError(f"storage must be one of {sorted(STORAGE_PLUGINS)}, got {storage_name!r}")
+        self.bag_path = Path(output.value or f"winflow_bag_{datetime.now():%Y%m%d_%H%M%S}").resolve()
+        self._typestore = get_typestore(Stores.ROS2_JAZZY)
+        self._writer = Writer(self.bag_path, version=BAG_VERSION, storage_plugin=STORAGE_PLUGINS[storage_name])
+        self._writer.open()
+        self._connections: dict[str, object] = {}
+        self._topic_subscriptions: dict[str, object] = {}
+        self.message_count = 0
+        self._pending: list[str] = []
+        for topic in topics.value:
+            resolved = self.resolve_topic_name(topic)
+            known = KNOWN_TOPICS.get(topic.lstrip("/"))
+            if known is None:
+                self._pending.append(resolved)
+                continue
+            qos = QoSProfile(
+                depth=known.depth, history=HistoryPolicy.KEEP_LAST,
+                reliability=ReliabilityPolicy.BEST_EFFORT if known.best_effort else ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL if known.transient_local else DurabilityPolicy.VOLATILE)
+            self._subscribe(resolved, known.msgtype, qos)
+        self._discovery_timer = self.create_timer(0.5, self._discover) if self._pending else None
+        self.create_service(Trigger, "~/matched_publishers", self._on_matched_publishers)
+        self.get_logger().info(
+            f"recording {len(self._connections)} topics to {self.bag_path} ({storage_name})"
+            + (f", waiting for unknown topics to appear: {self._pending}" if self._pending else ""))
+
+    def _subscribe(self, topic: str, msgtype: str, qos: QoSProfile) -> None:
+        """Register the bag connection and the raw subscription of one topic."""
+        self._connections[topic] = self._writer.add_connection(
+            topic, msgtype, typestore=self._typestore, offered_qos_profiles=[_bag_qos(qos)])
+        self._topic_subscriptions[topic] = self.create_subscription(
+            message_class(msgtype), topic, lambda data, t=topic: self._write(t, data), qos, raw=True)
+
+    def _write(self, topic: str, data: bytes) -> None:
+        self._writer.write(self._connections[topic], time.time_ns(), data)
+        self.message_count += 1
+
+    def _discover(self) -> None:
+        """Subscribe topics not in KNOWN_TOPICS once the graph names their type, with their publishers' QoS."""
+        graph = dict(self.get_topic_names_and_types())
+        for topic in list(self._pending):
+            types = graph.get(topic, [])
+            if len(types) != 1:
+                if len(types) > 1:
+                    self.get_logger().warning(f"not recording {topic}: several types {types}")
+                    self._pending.remove(topic)
+                continue
+            msgtype = types[0]
+            self._pending.remove(topic)
+            if msgtype not in self._typestore.fielddefs:
+                self.get_logger().warning(f"not recording {topic}: type {msgtype} unknown to the rosbags typestore")
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            transient = bool(publishers) and all(
+                p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publishers)
+            reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in publishers)
+            qos = QoSProfile(
+                depth=QUEUE_DEPTH, history=HistoryPolicy.KEEP_LAST,
+                reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE)
+            self._subscribe(topic, msgtype, qos)
+            self.get_logger().info(f"recording {topic} ({msgtype})")
+        if not self._pending and self._discovery_timer is not None:
+            self._discovery_timer.cancel()
+
+    def _on_matched_publishers(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """JSON {topic: publishers this recorder's subscription has matched} (the recorder's own view)."""
+        response.success = True
+        response.message = json.dumps({t: s.get_publisher_count() for t, s in self._topic_subscriptions.items()})
+        return response
+
+    def close_bag(self) -> None:
+        """Finish the bag (writes metadata.yaml), so it is valid for rosbags and ros2 bag."""
+        self._writer.close()
+
+
+def main(args: list[str] | None = None) -> None:
+    # Own signal handling: rclpy's would shut the context down at once and drop what is still queued.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        recorder = Recorder()
+    except (ValueError, WriterError) as error:
+        rclpy.logging.get_logger(NODE_NAME).error(str(error))
+        rclpy.try_shutdown()
+        raise SystemExit(2) from None
+    stop_requested = []
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop_requested.append(True))
+    try:
+        while not stop_requested:
+            rclpy.spin_once(recorder, timeout_sec=0.1)
+        # Write what arrived before the stop: spin until no message came for DRAIN_QUIET seconds.
+        now = time.monotonic()
+        deadline, quiet_since, written = now + DRAIN_TIMEOUT, now, recorder.message_count
+        while now < deadline and now - quiet_since < DRAIN_QUIET:
+            rclpy.spin_once(recorder, timeout_sec=0.05)
+            now = time.monotonic()
+            if recorder.message_count != written:
+                quiet_since, written = now, recorder.message_count
+    finally:
+        recorder.close_bag()
+        recorder.destroy_node()
+        rclpy.try_shutdown()
+    rclpy.logging.get_logger(NODE_NAME).info(f"wrote {recorder.message_count} messages to {recorder.bag_path}")
+
+
+if __name__ == "__main__":
+    main()
