@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -10,6 +9,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
+
+from winflow_ros.processes import stop_process_group
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,17 +43,7 @@ def node_process(module: str, args: Sequence[str] = (), *, log_path: Path | None
 
 def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
     """SIGINT the process group (a clean rclpy shutdown), SIGKILL it if it does not exit in time."""
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGINT)
-            proc.wait(timeout=timeout)
-        except (ProcessLookupError, subprocess.TimeoutExpired):
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            proc.wait(timeout=timeout)
-    return proc.returncode
+    return stop_process_group(proc, timeout)
 
 
 def wait_until(predicate: Callable[[], bool], timeout: float, spin: Callable[[], None] | None = None,

@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import shlex
-import signal
 import subprocess
 import sys
 import time
@@ -39,6 +38,7 @@ from std_srvs.srv import SetBool, Trigger
 from sim_bridge.faults import FAULT_NAMES
 from winflow_ros.analysis import BagError, analyze
 from winflow_ros.flownets.config import VARIANTS
+from winflow_ros.processes import stop_process_group
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "winflow_ros"
@@ -64,7 +64,7 @@ def config_dir() -> Path:
 
 
 def default_warmup(steps: int) -> int:
-    """A fifth of the budget in whole episodes (50 steps): the paper's 10k warm-up at 50k steps."""
+    """A fifth of the budget in whole episodes (50 steps), so a short run reaches dual training early."""
     return max(50, round(steps * 0.2 / 50) * 50)
 
 
@@ -88,14 +88,8 @@ class Child:
 
     def stop(self) -> int:
         """SIGINT (a clean rclpy shutdown), SIGKILL if it does not exit within STOP_TIMEOUT; the exit code."""
-        if self.alive():
-            os.killpg(self.process.pid, signal.SIGINT)
-            try:
-                self.process.wait(timeout=STOP_TIMEOUT)
-            except subprocess.TimeoutExpired:
-                print(f"[main_job] {self.name} did not stop on SIGINT within {STOP_TIMEOUT:.0f} s; killing it")
-                os.killpg(self.process.pid, signal.SIGKILL)
-                self.process.wait(timeout=STOP_TIMEOUT)
+        stop_process_group(self.process, STOP_TIMEOUT, on_kill=lambda: print(
+            f"[main_job] {self.name} did not stop on SIGINT within {STOP_TIMEOUT:.0f} s; killing it"))
         self._log.close()
         return self.process.returncode
 
