@@ -19,6 +19,8 @@ import pytest
 
 from winflow_ros.benchmark.results import records_from_csv
 
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 RAY = Path(sys.executable).parent / "ray"
 SWEEP = [

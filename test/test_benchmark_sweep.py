@@ -14,6 +14,8 @@ import pytest
 from winflow_ros.benchmark import cli
 from winflow_ros.benchmark.results import EVAL_COLUMNS, records_from_csv
 
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 TINY = [
     "--methods", "winflownets", "sac", "--conditions", "normal", "actuator_damage", "--seeds", "0",

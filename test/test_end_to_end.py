@@ -7,10 +7,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 from rosbags.highlevel import AnyReader
 
 from ros_helpers import REPO_ROOT, ros_env
+
+pytestmark = [pytest.mark.ros_graph, pytest.mark.slow]
 
 STEPS, WARMUP = 1500, 500
 

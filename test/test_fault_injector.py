@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 from ros_helpers import REPO_ROOT, SimDriver, node_process, ros_node, stop_process, wait_until
 
+pytestmark = pytest.mark.ros_graph
+
 SIM_CONFIG = REPO_ROOT / "config" / "sim.yaml"
 INJECTOR_CONFIG = REPO_ROOT / "config" / "fault_injector.yaml"
 INJECTOR = "fault_injector"

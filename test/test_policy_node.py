@@ -15,6 +15,8 @@ from winflow_ros import policy_params
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
 from winflow_ros.policy_node import CHECKPOINT_FILE, CONFIG_FIELDS, RUNTIME_FIELDS
 
+pytestmark = pytest.mark.ros_graph
+
 REPO = Path(__file__).resolve().parents[1]
 POLICY_YAML = REPO / "config" / "policy.yaml"
 SIM_YAML = REPO / "config" / "sim.yaml"

@@ -17,6 +17,8 @@ from ros_helpers import node_process, ros_env, stop_process, wait_until
 from winflow_ros import analysis
 from winflow_ros.recorder_node import DEFAULT_TOPICS
 
+pytestmark = pytest.mark.ros_graph
+
 REPO = Path(__file__).resolve().parents[1]
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 STRING = "std_msgs/msg/String"

@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 from ros_helpers import REPO_ROOT, SimDriver, node_process, ros_node, stop_process, wait_until
 
+pytestmark = pytest.mark.ros_graph
+
 SIM_CONFIG = REPO_ROOT / "config" / "sim.yaml"
 SIM = "sim_bridge.sim_node"
 CONTROL_PERIOD_NS = 20_000_000  # one control step: frame_skip 2 x 0.01 s
