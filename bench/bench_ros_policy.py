@@ -103,7 +103,9 @@ def ros_run(probe: Probe, env: dict[str, str], logs: Path, mode: str, policy: di
     children = [
         Child("sim", node_command("sim_bridge.sim_node", CONFIG / "sim.yaml", {"mode": mode}),
               logs / f"sim_{mode}.log"),
-        Child("policy", node_command("winflow_ros.policy_node", CONFIG / "policy.yaml", {"mode": mode, **policy}),
+        # No greedy evaluation episodes: every measured episode is one the offline trainer also runs.
+        Child("policy", node_command("winflow_ros.policy_node", CONFIG / "policy.yaml",
+                                     {"mode": mode, "eval_every_episodes": 0, **policy}),
               logs / f"policy_{mode}.log"),
     ]
     for child in children:

@@ -45,10 +45,14 @@ def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
             elif connection.topic == "/diagnostics":
                 sim_status += [{kv.key: kv.value for kv in s.values}
                                for s in msg.status if s.name.startswith("reacher_sim")]
-    # Every episode from the first on, warm-up then dual training, to the budget.
-    assert [e["env_steps"] for e in episodes] == list(range(50, STEPS + 1, 50))
-    phases = [e["phase"] for e in episodes]
+    # Every training episode from the first on, warm-up then dual training, to the budget; every 10th
+    # dual-phase episode (config/policy.yaml) is an evaluation episode that adds no env steps.
+    training = [e for e in episodes if not e["evaluation"]]
+    assert [e["env_steps"] for e in training] == list(range(50, STEPS + 1, 50))
+    phases = [e["phase"] for e in training]
     assert phases == ["warmup"] * (WARMUP // 50) + ["dual"] * ((STEPS - WARMUP) // 50)
+    evaluation = [e for e in episodes if e["evaluation"]]
+    assert [(e["phase"], e["env_steps"]) for e in evaluation] == [("dual", WARMUP + 450), ("dual", WARMUP + 900)]
     # The switch reached the sim: the injector confirmed it, the sim's own diagnostics show the damage.
     assert [f["fault"] for f in faults] == ["none", "actuator_damage"]
     assert sim_status[0]["fault_active"] == "false" and sim_status[-1]["fault_active"] == "true"
@@ -59,7 +63,8 @@ def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
     row = next(line for line in report.splitlines() if line.startswith("| 1 | actuator_damage"))
     switch_step = int(row.split("|")[3])
     assert STEPS // 2 <= switch_step <= STEPS // 2 + 100  # switched after the episode that reached 750
-    assert "- episodes: 30, env steps: 1500" in report
+    assert "- episodes: 30, env steps: 1500, evaluation episodes: 2" in report
+    assert "Mean return of the last 2 evaluation episodes" in report
     assert "python -m winflow_ros.main_job --steps 1500" in report
     assert (out / "learning_curve.png").read_bytes().startswith(b"\x89PNG")
     assert json.loads((out / "run.json").read_text())["fault_step"] == STEPS // 2

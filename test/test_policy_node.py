@@ -24,7 +24,7 @@ SIM_YAML = REPO / "config" / "sim.yaml"
 FAST = {"warmup_steps": 300, "candidate_actions": 100, "flow_actions": 8, "flow_hidden": 32, "flow_layers": 1,
         "retrieval_hidden": 32, "retrieval_layers": 1, "flow_batch_episodes": 4, "flow_updates_per_episode": 1,
         "retrieval_batch_size": 64, "retrieval_updates_per_episode": 2, "buffer_capacity": 20_000,
-        "log_every_episodes": 1, "sim_timeout": 1.0}
+        "log_every_episodes": 1, "sim_timeout": 1.0, "eval_every_episodes": 3}
 
 
 def ros_args(params_file: Path, overrides: dict[str, object]) -> list[str]:
@@ -144,20 +144,30 @@ def test_policy_learns_over_ros_saves_loads_and_survives_the_sim_going_away(tmp_
     with node_process("sim_bridge.sim_node", sim_args, log_path=tmp_path / "sim.log") as sim, \
             node_process("winflow_ros.policy_node", ros_args(POLICY_YAML, {**FAST, "checkpoint_dir": checkpoints}),
                          log_path=tmp_path / "policy.log") as policy:
-        # Warm-up (uniform actions, G trains), then dual training (F acts, F and G train).
-        probe.wait(lambda: any(e["phase"] == "dual" for e in probe.episodes[:-1]), 120, "dual-phase episodes")
+        # Warm-up (uniform actions, G trains), then dual training (F acts, F and G train), with every
+        # third dual-phase episode an evaluation episode (argmax of F, not stored, no update).
+        probe.wait(lambda: sum(e["phase"] == "dual" for e in probe.episodes[:-1]) >= 7, 180, "dual-phase episodes")
         assert policy.poll() is None and sim.poll() is None
         warmup = [e for e in probe.episodes if e["phase"] == "warmup"]
         dual = [e for e in probe.episodes if e["phase"] == "dual"]
         assert warmup and warmup[-1]["env_steps"] == FAST["warmup_steps"]
         assert all(e["losses"]["flow_loss"] is None and e["losses"]["retrieval_loss"] > 0 for e in warmup)
-        assert all(e["losses"]["flow_loss"] is not None for e in dual)
-        steps = [e["env_steps"] for e in probe.episodes]
-        assert steps == list(range(steps[0], steps[-1] + 1, 50))  # 50 steps per episode, none lost
+        assert not any(e["evaluation"] for e in warmup)  # uniform by design in warm-up: nothing to evaluate
+        assert [e["evaluation"] for e in dual] == [(i + 1) % 3 == 0 for i in range(len(dual))]
+        training = [e for e in probe.episodes if not e["evaluation"]]
+        assert all(e["losses"]["flow_loss"] is not None for e in training if e["phase"] == "dual")
+        steps = [e["env_steps"] for e in training]
+        assert steps == list(range(steps[0], steps[-1] + 1, 50))  # 50 steps per training episode, none lost
         assert all(e["buffer_size"] == e["env_steps"] for e in probe.episodes)  # one shared buffer
+        for before, evaluation, after in zip(probe.episodes, probe.episodes[1:], probe.episodes[2:]):
+            if evaluation["evaluation"]:  # neither stored nor counted nor trained on
+                assert (evaluation["buffer_size"], evaluation["env_steps"], evaluation["episode"]) == \
+                    (before["buffer_size"], before["env_steps"], before["episode"])
+                assert evaluation["losses"]["flow_loss"] is None and evaluation["losses"]["retrieval_loss"] is None
+                assert after["buffer_size"] == evaluation["buffer_size"] + 50
         assert all(-200 < e["return"] < 0 and e["sim_time"] > 0 for e in probe.episodes)
-        probe.wait(lambda: len(probe.returns) >= len(probe.episodes), 10, "episode returns")
-        assert probe.returns[-len(probe.episodes):] == [e["return"] for e in probe.episodes]
+        probe.wait(lambda: len(probe.returns) >= len(training), 10, "episode returns")
+        assert probe.returns[-len(training):] == [e["return"] for e in training]  # training returns only
         assert probe.phases[-1] == "dual" and "warmup" in probe.phases
         assert all(len(c) == 2 and all(-1 <= a <= 1 for a in c) for c in probe.commands)
         probe.wait(lambda: probe.diagnostics and probe.diagnostics[-1]["phase"] == "dual", 10, "diagnostics")
@@ -171,6 +181,8 @@ def test_policy_learns_over_ros_saves_loads_and_survives_the_sim_going_away(tmp_
         assert not refused.successful and "flow_actions" in refused.reason
         assert not probe.set("flow_hidden", 64).successful
         assert not probe.set("mode", "realtime").successful
+        refused = probe.set("eval_every_episodes", -1)
+        assert not refused.successful and probe.get("eval_every_episodes") == 3
         assert probe.set("flow_actions", 16).successful and probe.get("flow_actions") == 16
 
         # Save, then a corrupt file is refused and changes nothing, then the real load rewinds the counters.
@@ -226,6 +238,7 @@ def test_policy_learns_over_ros_saves_loads_and_survives_the_sim_going_away(tmp_
     log = (tmp_path / "policy.log").read_text()
     assert "no state from the sim" in log and "sim is back" in log
     assert re.search(r"episode \d+ \| env steps \d+ \| phase dual \| return", log)
+    assert re.search(r"evaluation episode after \d+ env steps \| return -?\d", log)
 
 
 def test_invalid_states_are_dropped_and_counted(tmp_path: Path, probe: Probe) -> None:
@@ -284,6 +297,8 @@ def test_realtime_mode_keeps_acting_while_it_trains(tmp_path: Path, probe: Probe
         probe.wait(lambda: probe.diagnostics and probe.diagnostics[-1]["mode"] == "realtime", 10, "diagnostics")
         assert int(probe.diagnostics[-1]["latency_samples"]) > 200
     dual = [e for e in probe.episodes if e["phase"] == "dual"]
-    assert all(e["losses"]["flow_loss"] is not None for e in dual)
-    steps = [e["env_steps"] for e in probe.episodes]
+    assert [e["evaluation"] for e in dual] == [(i + 1) % 3 == 0 for i in range(len(dual))]
+    training = [e for e in probe.episodes if not e["evaluation"]]
+    assert all(e["losses"]["flow_loss"] is not None for e in training if e["phase"] == "dual")
+    steps = [e["env_steps"] for e in training]
     assert steps == list(range(steps[0], steps[-1] + 1, 50))

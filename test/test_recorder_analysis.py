@@ -25,11 +25,11 @@ STRING = "std_msgs/msg/String"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def _episode(index: int, ret: float, phase: str, wall_time: float | None = None) -> str:
+def _episode(index: int, ret: float, phase: str, wall_time: float | None = None, evaluation: bool = False) -> str:
     """A learning/episode record as the policy node writes it (without wall_time: the bag time counts)."""
-    record = {"episode": index, "env_steps": 50 * index, "return": ret, "phase": phase,
-              "losses": {"flow_loss": 1.5, "retrieval_loss": None}, "buffer_size": 50 * index,
-              "sim_time": 1.02 * index}
+    record = {"episode": index, "env_steps": 50 * index, "return": ret, "phase": phase, "evaluation": evaluation,
+              "losses": {"flow_loss": None if evaluation else 1.5, "retrieval_loss": None},
+              "buffer_size": 50 * index, "sim_time": 1.02 * index}
     return json.dumps(record if wall_time is None else {**record, "wall_time": wall_time})
 
 
@@ -89,6 +89,51 @@ def test_analysis_of_a_designed_run(tmp_path: Path, storage: StoragePlugin) -> N
     assert "| 2 | reduced_rom | 4025 | -10.00 ± 0.00 (n=10) | -30.00 | -30.00 | not recovered (20 episodes" in text
     assert "skipped malformed records: 1" in text
     assert "**-30.00 ± 0.00**" in text
+    assert summary.series == "training" and "the bag has no evaluation episodes" in text
+
+
+def test_analysis_prefers_the_evaluation_episodes(tmp_path: Path) -> None:
+    """Training returns stay at the exploration level (-40); the evaluation episodes (one after every second
+    dual episode) show the fault: -10 before, -25 for the evaluations at episodes 52-60, then -10 again."""
+    t0 = 1000.0
+    records = [("/fault_events", t0, _fault("none", t0))]
+    for i in range(1, 101):
+        records.append(("/learning/episode", t0 + i, _episode(i, -40.0, "warmup" if i <= 20 else "dual")))
+        if i > 20 and i % 2 == 0:
+            ret = -25.0 if 50 < i <= 60 else -10.0
+            records.append(("/learning/episode", t0 + i + 0.2, _episode(i, ret, "dual", evaluation=True)))
+        if i == 50:
+            records.append(("/fault_events", t0 + i + 0.5, _fault("actuator_damage", t0 + i + 0.5)))
+    bag = write_bag(tmp_path / "bag", StoragePlugin.MCAP, records)
+    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=5, tolerance=0.1, final_episodes=10)
+
+    run = analysis.read_bag(bag)
+    assert (len(run.training_episodes), len(run.evaluation_episodes)) == (100, 40)
+    assert summary.series == "evaluation"
+    assert summary.phases == [("warmup", 0, 1000), ("dual", 1000, 5000)]
+    (damage,) = summary.faults
+    assert damage.env_steps == 2525  # interpolated between training episodes 50 and 51
+    assert (damage.pre_mean, damage.pre_count, damage.post_first_mean) == (pytest.approx(-10.0), 5,
+                                                                           pytest.approx(-25.0))
+    # 5 evaluations clear of the -25 ones first at the one after episode 70: 3500 - 2525 steps.
+    assert damage.steps_to_recover == 975
+    assert (summary.final_mean, summary.final_count) == (pytest.approx(-10.0), 10)
+    # From the training series the fault would be invisible (-40 throughout, "recovered" at once).
+    training_only = analysis.RunLog(bag=run.bag, episodes=run.training_episodes, fault_events=run.fault_events,
+                                    skipped_records=0)
+    training_summary = analysis.summarize(training_only, window=5, tolerance=0.1, final_episodes=10)
+    assert training_summary.series == "training" and training_summary.final_mean == pytest.approx(-40.0)
+    assert training_summary.faults[0].steps_to_recover == 2750 - 2525
+
+    text = report.read_text()
+    assert "- episodes: 100, env steps: 5000, evaluation episodes: 40" in text
+    assert "computed from the evaluation episodes (argmax of F" in text
+    assert "| 1 | actuator_damage | 2525 | -10.00 ± 0.00 (n=5) | -25.00 | -10.00 | 975 |" in text
+    assert "Mean return of the last 10 evaluation episodes: **-10.00 ± 0.00**" in text
+    assert png.read_bytes().startswith(PNG_MAGIC)
+    # The evaluation series is drawn: the curve differs from the one of the training episodes alone.
+    analysis.plot(training_only, training_summary, tmp_path / "training_only.png")
+    assert png.read_bytes() != (tmp_path / "training_only.png").read_bytes()
 
 
 def test_a_fault_before_any_episode_has_no_baseline(tmp_path: Path) -> None:

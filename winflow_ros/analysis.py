@@ -13,6 +13,12 @@ switch), the arm has recovered at the first post-switch episode i at which the m
 post-switch episodes i-W+1..i is >= P - tolerance * |P|. Steps to recover = env steps at the end of
 episode i minus env steps at the switch; 'not recovered' if that never happens before the next
 switch or the end of the bag. An episode counts as post-switch if it ended after the switch.
+
+Series: the policy node runs an evaluation episode (argmax of F, not stored or trained on,
+`"evaluation": true`) every `eval_every_episodes` dual-phase episodes; training episodes sample
+actions in proportion to exp F and so sit near the random-policy level. The before/after figures,
+the recovery and the final performance use the evaluation episodes when the bag has any, else the
+training episodes; the report says which. The curve shows both.
 """
 from __future__ import annotations
 
@@ -48,6 +54,7 @@ class Episode:
     time: float
     losses: dict[str, float] = field(default_factory=dict)
     buffer_size: int | None = None
+    evaluation: bool = False  # deterministic (argmax of F), not trained on
 
 
 @dataclass(frozen=True)
@@ -65,10 +72,18 @@ class RunLog:
     """What a bag says about one training run."""
 
     bag: Path
-    episodes: list[Episode]  # in time order; cflownets pretrain episodes are only counted
+    episodes: list[Episode]  # training and evaluation, in time order; cflownets pretrain episodes are only counted
     fault_events: list[FaultEvent]
     skipped_records: int
     pretrain_episodes: int = 0
+
+    @property
+    def training_episodes(self) -> list[Episode]:
+        return [e for e in self.episodes if not e.evaluation]
+
+    @property
+    def evaluation_episodes(self) -> list[Episode]:
+        return [e for e in self.episodes if e.evaluation]
 
 
 @dataclass(frozen=True)
@@ -97,6 +112,7 @@ class Summary:
     final_count: int
     window: int
     tolerance: float
+    series: str  # "evaluation" or "training": the episodes the figures are computed from
 
 
 def _match(topic: str, name: str) -> bool:
@@ -147,7 +163,7 @@ def read_bag(bag: Path) -> RunLog:
         raise BagError(f"{bag}: damaged bag ({type(error).__name__}: {error})") from None
     # cflownets pretrain episodes are data for G only and not counted in env steps (the curve starts at 0).
     trained = sorted((e for e in episodes if e.phase != "pretrain"), key=lambda e: e.time)
-    if not trained:
+    if not any(not e.evaluation for e in trained):
         raise BagError(f"{bag}: {EPISODE_TOPIC} holds no valid episode records beyond pretraining "
                        f"({len(episodes)} pretrain, {skipped} malformed)")
     events.sort(key=lambda e: e.time)
@@ -182,7 +198,7 @@ def _episode(text: str, receive_time: float) -> Episode | None:
     return Episode(index=int(record.get("episode", -1)), env_steps=int(steps), ret=ret,
                    phase=str(record.get("phase", "unknown")), time=wall if wall is not None else receive_time,
                    losses={k: v for k, v in losses.items() if _finite(v) is not None},
-                   buffer_size=record.get("buffer_size"))
+                   buffer_size=record.get("buffer_size"), evaluation=record.get("evaluation") is True)
 
 
 def _fault_event(text: str, receive_time: float) -> FaultEvent | None:
@@ -229,11 +245,16 @@ def _moving_average(values: np.ndarray, window: int) -> np.ndarray:
 
 
 def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episodes: int = 20) -> Summary:
-    """Phases, per-fault before/after/recovery figures and final performance of a run."""
+    """Phases, per-fault before/after/recovery figures and final performance of a run.
+
+    The figures come from the evaluation episodes when the run has any, else from the training ones.
+    """
     if window < 1 or final_episodes < 1 or not tolerance >= 0:
         raise ValueError(f"window ({window}) and final_episodes ({final_episodes}) must be >= 1, "
                          f"tolerance ({tolerance}) >= 0")
-    episodes = run.episodes
+    training = run.training_episodes
+    series = "evaluation" if run.evaluation_episodes else "training"
+    episodes = run.evaluation_episodes or training
     times = np.array([e.time for e in episodes])
     returns = np.array([e.ret for e in episodes])
     switches = fault_switches(run.fault_events)
@@ -244,7 +265,7 @@ def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episo
         pre = returns[(times > segment_start) & (times <= event.time)][-window:]
         post_mask = (times > event.time) & (times <= segment_end)
         post, post_steps = returns[post_mask], np.array([e.env_steps for e in episodes])[post_mask]
-        switch_steps = env_steps_at(event.time, episodes)
+        switch_steps = env_steps_at(event.time, training)
         pre_mean = float(pre.mean()) if len(pre) else None
         steps_to_recover = None
         if pre_mean is not None and len(post) >= window:
@@ -258,8 +279,9 @@ def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episo
             segment_last_mean=float(post[-window:].mean()) if len(post) else None,
             post_count=len(post), steps_to_recover=steps_to_recover))
     final = returns[-final_episodes:]
-    return Summary(phases=phase_spans(episodes), faults=reports, final_mean=float(final.mean()),
-                   final_std=float(final.std()), final_count=len(final), window=window, tolerance=tolerance)
+    return Summary(phases=phase_spans(training), faults=reports, final_mean=float(final.mean()),
+                   final_std=float(final.std()), final_count=len(final), window=window, tolerance=tolerance,
+                   series=series)
 
 
 def _fault_label(event: FaultEvent) -> str:
@@ -269,11 +291,11 @@ def _fault_label(event: FaultEvent) -> str:
 
 
 def plot(run: RunLog, summary: Summary, path: Path) -> None:
-    """Episode return over env steps, phases shaded, each fault switch a labelled vertical line."""
+    """Training and evaluation returns over env steps, phases shaded, each fault switch a labelled line."""
     from matplotlib.figure import Figure
 
-    steps = np.array([e.env_steps for e in run.episodes])
-    returns = np.array([e.ret for e in run.episodes])
+    steps = np.array([e.env_steps for e in run.training_episodes])
+    returns = np.array([e.ret for e in run.training_episodes])
     figure = Figure(figsize=(10, 5), dpi=110)
     axes = figure.add_subplot()
     shaded = set()
@@ -281,10 +303,14 @@ def plot(run: RunLog, summary: Summary, path: Path) -> None:
         axes.axvspan(start, end, color=PHASE_COLOURS.get(phase, "#eeeeee"), alpha=0.8, lw=0,
                      label=None if phase in shaded else f"phase: {phase}")
         shaded.add(phase)
-    axes.plot(steps, returns, ".", color="#7f7f7f", ms=3, alpha=0.6, label="episode return")
+    axes.plot(steps, returns, ".", color="#7f7f7f", ms=3, alpha=0.6, label="training episode return (sampled)")
     if len(returns) >= summary.window:
         axes.plot(steps[summary.window - 1:], _moving_average(returns, summary.window), color="#1f4e9c", lw=1.8,
-                  label=f"moving average ({summary.window} episodes)")
+                  label=f"training moving average ({summary.window} episodes)")
+    evaluation = run.evaluation_episodes
+    if evaluation:
+        axes.plot([e.env_steps for e in evaluation], [e.ret for e in evaluation], "D-", color="#8e44ad", ms=4,
+                  lw=1.2, label="evaluation episode return (argmax of F)")
     for report in summary.faults:
         axes.axvline(report.env_steps, color="#c0392b", lw=1.5, ls="--")
         axes.annotate(f"fault: {report.event.fault}", (report.env_steps, 1.0),
@@ -306,14 +332,19 @@ def _number(value: float | None) -> str:
 
 def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
     """The report: run size, phases, one row per fault switch, final performance, definitions."""
-    last = run.episodes[-1]
+    last = run.training_episodes[-1]
+    evaluation_count = len(run.evaluation_episodes)
+    series = (f"the {summary.series} episodes" + (" (argmax of F, not trained on)" if summary.series == "evaluation"
+                                                   else " (the stochastic policy, as it acted; the bag has no "
+                                                        "evaluation episodes)"))
     lines = [
         f"# WINFlowNets run report: `{run.bag.resolve().parent.name}/{run.bag.name}`",
         "",
         f"![learning curve]({png_name})",
         "",
         f"- bag: `{run.bag}`",
-        f"- episodes: {len(run.episodes)}, env steps: {last.env_steps}"
+        f"- episodes: {len(run.training_episodes)}, env steps: {last.env_steps}"
+        + (f", evaluation episodes: {evaluation_count}" if evaluation_count else "")
         + (f", pretrain episodes (G's data, not counted): {run.pretrain_episodes}" if run.pretrain_episodes else "")
         + (f", skipped malformed records: {run.skipped_records}" if run.skipped_records else ""),
         f"- fault events in bag: {len(run.fault_events)}, fault switches: {len(summary.faults)}",
@@ -325,6 +356,8 @@ def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
         *[f"| {phase} | {start} - {end} |" for phase, start, end in summary.phases],
         "",
         "## Fault switches",
+        "",
+        f"Returns before and after each switch and the steps to recover are computed from {series}.",
         "",
     ]
     if summary.faults:
@@ -350,16 +383,16 @@ def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
         "",
         "## Final performance",
         "",
-        f"Mean return of the last {summary.final_count} training episodes: "
+        f"Mean return of the last {summary.final_count} {summary.series} episodes: "
         f"**{summary.final_mean:.2f} ± {summary.final_std:.2f}** (std), phase `{last.phase}`"
         + (", last losses: " + ", ".join(f"{k}={v:.4g}" for k, v in sorted(last.losses.items()))
            if last.losses else "") + ".",
         "",
-        "Returns are dense Reacher-v5 returns of training episodes (the stochastic policy, as it acted).",
+        f"Returns are dense Reacher-v5 returns of {series}.",
         "",
         "## Definitions",
         "",
-        f"Recovery: with W = {summary.window} episodes and P = mean return of the last W episodes that ended "
+        f"Recovery ({summary.series} episodes): with W = {summary.window} episodes and P = mean return of the last W episodes that ended "
         "before the switch (since the previous switch), the arm has recovered at the first post-switch episode "
         f"at which the mean return of the last W post-switch episodes is >= P - {summary.tolerance:g} × |P|. "
         "Steps to recover = env steps at the end of that episode minus env steps at the switch (so at least "
@@ -399,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"wrote {png} and {report}")
     print(f"final performance: {summary.final_mean:.2f} ± {summary.final_std:.2f} "
-          f"(last {summary.final_count} episodes); fault switches: {len(summary.faults)}")
+          f"(last {summary.final_count} {summary.series} episodes); fault switches: {len(summary.faults)}")
     return 0
 
 

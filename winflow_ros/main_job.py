@@ -225,7 +225,8 @@ def _progress(episode: dict, steps: int, started: float) -> str:
     eta = (steps - episode["env_steps"]) / rate if rate > 0 else float("nan")
     losses = " ".join(f"{k} {v:.3g}" for k, v in episode["losses"].items() if v is not None and k.endswith("loss"))
     return (f"[main_job] {episode['env_steps']}/{steps} env steps | episode {episode['episode']} | "
-            f"phase {episode['phase']} | return {episode['return']:.2f} | {losses} | "
+            f"phase {episode['phase']}{' (evaluation)' if episode.get('evaluation') else ''} | "
+            f"return {episode['return']:.2f} | {losses} | "
             f"{rate:.0f} steps/s | eta {eta:.0f} s")
 
 
@@ -321,7 +322,7 @@ def run(args: argparse.Namespace) -> int:
                      else f"recovered in {fault.steps_to_recover} steps")
         print(f"[main_job] fault {fault.event.fault} at {fault.env_steps} steps: {recovered}")
     print(f"[main_job] final performance {summary.final_mean:.2f} ± {summary.final_std:.2f} "
-          f"(last {summary.final_count} episodes)")
+          f"(last {summary.final_count} {summary.series} episodes)")
     return status
 
 

@@ -11,7 +11,9 @@ reset client has a group of its own, so no callback ever waits on a future of it
 Lockstep mode trains at each episode end inside the control callback (the sim waits for the next
 command anyway). Realtime mode never trains in the control path: finished episodes go to a
 training thread that owns the agent; control acts with actor copies (agent.make_actor()) that take
-the new weights and phase at the next episode start after each update. Reference: docs/policy.md.
+the new weights and phase at the next episode start after each update. Every eval_every_episodes-th
+dual-phase episode is an evaluation episode: argmax actions, reported but never given to the agent.
+Reference: docs/policy.md.
 """
 from __future__ import annotations
 
@@ -106,6 +108,7 @@ class Episode:
     phase: str
     state: State
     agent_generation: int  # which agent collected it: a checkpoint load starts a new generation
+    evaluation: bool = False  # deterministic actions, never stored or trained on
     action: np.ndarray | None = None
     transitions: list[Transition] = field(default_factory=list)
     episode_return: float = 0.0
@@ -121,7 +124,8 @@ class PolicyNode(Node):
             self._config = WINFlowNetsConfig.from_dict({name: self._param(name) for name in CONFIG_FIELDS})
         except ValueError as error:
             raise InvalidParameterError(str(error)) from None
-        checked = self._validate_parameters(self.get_parameters(["mode", "checkpoint_every_episodes"]))
+        checked = self._validate_parameters(
+            self.get_parameters(["mode", "checkpoint_every_episodes", "eval_every_episodes"]))
         if not checked.successful:
             raise InvalidParameterError(checked.reason)
         torch.set_num_threads(self._param("torch_threads"))
@@ -165,7 +169,9 @@ class PolicyNode(Node):
         self._resent_commands = 0
         self._last_command_at = -math.inf
         self._finished_episodes = 0  # all episodes this node completed (pretrain ones too)
-        self._recent_returns: deque[float] = deque(maxlen=10)
+        self._dual_episodes = 0  # dual-phase episodes completed (training and evaluation): the evaluation cadence
+        self._recent_returns: deque[float] = deque(maxlen=10)  # of training episodes
+        self._last_eval_return: float | None = None
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._reset_times: deque[float] = deque(maxlen=100)  # reset request -> first command of the episode
         self._last_losses: dict[str, float | None] = {}
@@ -222,6 +228,10 @@ class PolicyNode(Node):
         self.declare_parameter("checkpoint_every_episodes", 0, ParameterDescriptor(
             description="write a checkpoint every this many trained episodes; 0: only on ~/save_checkpoint",
             integer_range=[IntegerRange(from_value=0, to_value=1_000_000, step=1)]))
+        self.declare_parameter("eval_every_episodes", 10, ParameterDescriptor(
+            description="every Nth dual-phase episode (with training on) is an evaluation episode: argmax of F, "
+                        "not stored, no update after it; 0: never",
+            integer_range=[IntegerRange(from_value=0, to_value=1_000_000, step=1)]))
         self.declare_parameter("log_every_episodes", 10, ParameterDescriptor(
             description="one progress log line every this many episodes",
             integer_range=[IntegerRange(from_value=1, to_value=1_000_000, step=1)]))
@@ -252,6 +262,9 @@ class PolicyNode(Node):
                 if values.get("checkpoint_every_episodes", self._param("checkpoint_every_episodes")) > 0 \
                         and not directory:
                     raise ValueError("periodic checkpoints (checkpoint_every_episodes > 0) need a checkpoint_dir")
+            every_eval = values.get("eval_every_episodes", 0)
+            if isinstance(every_eval, bool) or not isinstance(every_eval, int) or every_eval < 0:
+                raise ValueError(f"eval_every_episodes must be an int >= 0, got {every_eval!r}")
         except ValueError as error:
             return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
@@ -346,6 +359,8 @@ class PolicyNode(Node):
             return
         self._episode = None
         self._waiting_since = time.monotonic()
+        if episode.phase == "dual":
+            self._dual_episodes += 1
         if self._realtime:
             self._request_reset()
             self._training_queue.put(episode)
@@ -369,12 +384,17 @@ class PolicyNode(Node):
                     self._actor, self._staged_actor = self._staged_actor, self._actor
                     self._staged_fresh = False
                 phase = self._staged_phase
-        self._episode = Episode(phase=phase, state=state, agent_generation=self._agent_generation)
+        every_eval = self._param("eval_every_episodes")
+        # Warm-up and pretrain act uniformly by design: only a dual-phase policy is worth evaluating.
+        evaluation = (phase == "dual" and self._param("training") and every_eval > 0
+                      and (self._dual_episodes + 1) % every_eval == 0)
+        self._episode = Episode(phase=phase, state=state, agent_generation=self._agent_generation,
+                                evaluation=evaluation)
         self._act(self._episode)
         self._reset_times.append(self._last_command_at - self._reset_requested_at)
 
     def _act(self, episode: Episode) -> None:
-        deterministic = not self._param("training")
+        deterministic = episode.evaluation or not self._param("training")
         if self._realtime:
             action = self._actor.act(episode.state.obs, deterministic)
         else:
@@ -473,41 +493,56 @@ class PolicyNode(Node):
             self._train_and_report(episode)
 
     def _train_and_report(self, episode: Episode) -> None:
-        """Give a complete episode to the agent, run its updates, publish and log the outcome."""
+        """Give a complete episode to the agent, run its updates, publish and log the outcome.
+
+        An evaluation episode never reaches the agent (the paper evaluates apart from training): no
+        observe(), no end_episode(), so the buffer, the counters and the networks stay as they were.
+        """
         with self._agent_lock:
             agent = self._agent
             if episode.agent_generation != self._agent_generation:
                 self._discarded_episodes += 1  # collected before a checkpoint load: not the loaded agent's
                 return
-            for t in episode.transitions:
-                agent.observe(t.obs, t.action, t.reward, t.next_obs, t.episode_end, t.distance)
-            losses = agent.end_episode()
+            if episode.evaluation:
+                losses = {"flow_loss": None, "retrieval_loss": None, "retrieval_lr": agent.retrieval_lr}
+            else:
+                for t in episode.transitions:
+                    agent.observe(t.obs, t.action, t.reward, t.next_obs, t.episode_end, t.distance)
+                losses = agent.end_episode()
             record = {
                 "episode": agent.episodes, "env_steps": agent.env_steps, "return": episode.episode_return,
-                "phase": episode.phase, "losses": losses, "buffer_size": agent.buffer_size,
-                "sim_time": episode.state.stamp * 1e-9, "training": agent.training, "wall_time": time.time(),
+                "phase": episode.phase, "evaluation": episode.evaluation, "losses": losses,
+                "buffer_size": agent.buffer_size, "sim_time": episode.state.stamp * 1e-9,
+                "training": agent.training, "wall_time": time.time(),
             }
             if agent.phase == "pretrain" or episode.phase == "pretrain":
                 record["pretrain_env_steps"] = agent.pretrain_env_steps
-            if self._realtime:
+            if self._realtime and not episode.evaluation:
                 with self._actor_lock:
                     self._staged_actor.sync_from(agent)
                     self._staged_phase, self._staged_fresh = agent.phase, True
             phase = agent.phase
             every = self._param("checkpoint_every_episodes")
-            checkpoint = every > 0 and agent.training and agent.episodes % every == 0
+            checkpoint = every > 0 and agent.training and not episode.evaluation and agent.episodes % every == 0
             if checkpoint:
                 self._save_checkpoint(agent)
-        self._last_losses = losses
         self._finished_episodes += 1
-        self._recent_returns.append(episode.episode_return)
-        # The episode record last: whoever waits for it (the main job) has the other two by then.
-        self._return_pub.publish(Float64(data=episode.episode_return))
+        if episode.evaluation:
+            self._last_eval_return = episode.episode_return
+        else:
+            self._last_losses = losses
+            self._recent_returns.append(episode.episode_return)
+            self._return_pub.publish(Float64(data=episode.episode_return))  # training returns only
+        # The episode record last: whoever waits for it (the main job) has the return and the phase by then.
         self._publish_phase(phase)
         self._episode_pub.publish(String(data=json.dumps(record)))
         self._log_progress(record)
 
     def _log_progress(self, record: dict) -> None:
+        if record["evaluation"]:  # rare and the figure users look for: always logged
+            self.get_logger().info(f"evaluation episode after {record['env_steps']} env steps | "
+                                   f"return {record['return']:.2f} (argmax of F, not stored)")
+            return
         if self._finished_episodes % self._param("log_every_episodes"):
             return
         count = len(self._recent_returns)
@@ -619,6 +654,7 @@ class PolicyNode(Node):
             "env_steps": str(agent.env_steps),
             "buffer_size": str(agent.buffer_size),
             "last_return": f"{self._recent_returns[-1]:.4f}" if self._recent_returns else "",
+            "last_eval_return": "" if self._last_eval_return is None else f"{self._last_eval_return:.4f}",
             "dropped_states": str(self._dropped_states),
             "last_drop_reason": self._last_drop_reason,
             "discarded_episodes": str(self._discarded_episodes),
