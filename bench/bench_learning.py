@@ -1,0 +1,333 @@
+"""Speed, memory and learning figures of the WINFlowNets learning core (one CPU thread).
+
+Run from the repository root:
+  .venv/bin/python bench/bench_learning.py throughput [--dual-steps 3000] [--sac-steps 3000]
+  .venv/bin/python bench/bench_learning.py latency [--calls 5000]
+  .venv/bin/python bench/bench_learning.py memory
+  .venv/bin/python bench/bench_learning.py compare --steps 20000 --seeds 0 1 2 \
+      --config default: --config original_like:flow_actions=99,flow_batch_episodes=64
+  .venv/bin/python bench/bench_learning.py all        (throughput, latency, memory)
+
+throughput: env steps per second including every update, of the default config on ReacherFaultEnv,
+in warm-up and in dual training, beside SB3 SAC (default hyperparameters) measured in the same
+process after its learning_starts. latency: act() for one state at the default M (and other M for
+the choice of M), p50/p99. memory: peak RSS of a process that fills a 1M-transition buffer and then
+trains from it (getrusage maxrss, in a child process so nothing else is counted). compare: learning
+curves of named configs (default + field=value changes) over seeds, evaluated on the dense return.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sim_bridge.gym_env import make_env  # noqa: E402
+from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
+from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
+
+DEFAULTS = Path(__file__).resolve().parents[1] / "config" / "winflownets.yaml"
+STATE_DIM, ACTION_DIM = 10, 2
+EVAL_SEED = 1_000_000  # evaluation episodes reset with EVAL_SEED + i: the same targets for every config
+
+
+def default_config() -> WINFlowNetsConfig:
+    return WINFlowNetsConfig.from_yaml(DEFAULTS)
+
+
+def parse_value(text: str) -> Any:
+    """A field value from the command line: int, float or string."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_config(spec: str) -> tuple[str, WINFlowNetsConfig]:
+    """'name:field=value,field=value' -> (name, default config with those changes)."""
+    name, _, changes = spec.partition(":")
+    pairs = [item.split("=", 1) for item in changes.split(",") if item]
+    return name, default_config().replace(**{key: parse_value(value) for key, value in pairs})
+
+
+# ------------------------------------------------------------------------------------ throughput
+def flow_steps_per_second(config: WINFlowNetsConfig, steps: int, seed: int) -> float:
+    """Env steps per second of run_episode (acting, storing, every update) over about `steps` steps."""
+    env = make_env(seed=seed)
+    agent = WINFlowNetsAgent(config, STATE_DIM, ACTION_DIM)
+    start_phase = agent.phase
+    started, begin = time.perf_counter(), agent.env_steps
+    while agent.env_steps - begin < steps:
+        run_episode(env, agent)
+        if agent.phase != start_phase:  # measure one phase only
+            raise RuntimeError(f"phase changed from {start_phase} to {agent.phase} during the measurement")
+    return (agent.env_steps - begin) / (time.perf_counter() - started)
+
+
+def dual_steps_per_second(config: WINFlowNetsConfig, warmup: int, steps: int, seed: int) -> float:
+    """Dual-phase rate: a short warm-up (not timed) fills the buffer, then `steps` timed dual steps."""
+    env = make_env(seed=seed)
+    agent = WINFlowNetsAgent(config.replace(warmup_steps=warmup), STATE_DIM, ACTION_DIM)
+    while agent.phase != "dual":
+        run_episode(env, agent)
+    started, begin = time.perf_counter(), agent.env_steps
+    while agent.env_steps - begin < steps:
+        run_episode(env, agent)
+    return (agent.env_steps - begin) / (time.perf_counter() - started)
+
+
+def sac_steps_per_second(steps: int, seed: int) -> float:
+    """SB3 SAC, default hyperparameters, env steps per second after learning_starts (all its updates)."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Clock(BaseCallback):
+        def __init__(self, learning_starts: int) -> None:
+            super().__init__()
+            self.learning_starts, self.started = learning_starts, 0.0
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps == self.learning_starts:
+                self.started = time.perf_counter()
+            return True
+
+    model = SAC("MlpPolicy", make_env(seed=seed), seed=seed, device="cpu")
+    clock = Clock(model.learning_starts)
+    model.learn(total_timesteps=model.learning_starts + steps, callback=clock)
+    return steps / (time.perf_counter() - clock.started)
+
+
+def bench_throughput(args: argparse.Namespace) -> None:
+    config = default_config()
+    load = ", ".join(f"{value:.2f}" for value in os.getloadavg())
+    print(f"load average {load} on {os.cpu_count()} cores (other processes share them)")
+    print(f"throughput (1 thread), default config: M={config.candidate_actions} K={config.flow_actions} "
+          f"B={config.flow_batch_episodes} episodes x {config.flow_updates_per_episode} flow updates, "
+          f"{config.retrieval_updates_per_episode} G updates/episode, F {config.flow_layers}x{config.flow_hidden}, "
+          f"G {config.retrieval_layers}x{config.retrieval_hidden}")
+    warm = flow_steps_per_second(config, args.warmup_steps, seed=0)
+    print(f"  WINFlowNets warm-up phase : {warm:8.1f} env steps/s over {args.warmup_steps} steps")
+    dual = dual_steps_per_second(config, warmup=1000, steps=args.dual_steps, seed=0)
+    print(f"  WINFlowNets dual phase    : {dual:8.1f} env steps/s over {args.dual_steps} steps (target >= 150)")
+    sac = sac_steps_per_second(args.sac_steps, seed=0)
+    print(f"  SB3 SAC (defaults)        : {sac:8.1f} env steps/s over {args.sac_steps} steps after learning_starts")
+    print(f"  ratio dual / SAC          : {dual / sac:8.2f}")
+
+
+# ------------------------------------------------------------------------------------ latency
+def act_latencies(agent: WINFlowNetsAgent, calls: int, deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(wall, thread CPU) milliseconds of each act() call on one state.
+
+    Wall time includes any time the OS gives the core to another process; CPU time is the work of
+    the call itself, which is what a dedicated core would see.
+    """
+    env = make_env(seed=0)
+    obs, _ = env.reset(seed=0)
+    for _ in range(50):  # warm the allocator and caches
+        agent.act(obs, deterministic)
+    wall, cpu = np.empty(calls), np.empty(calls)
+    for index in range(calls):
+        started, started_cpu = time.perf_counter_ns(), time.thread_time_ns()
+        agent.act(obs, deterministic)
+        cpu[index] = time.thread_time_ns() - started_cpu
+        wall[index] = time.perf_counter_ns() - started
+    return wall * 1e-6, cpu * 1e-6
+
+
+def bench_latency(args: argparse.Namespace) -> None:
+    config = default_config().replace(warmup_steps=0)  # dual phase: every act() evaluates F on M candidates
+    load = ", ".join(f"{value:.2f}" for value in os.getloadavg())
+    print(f"action selection latency for one state (1 thread, {args.calls} calls, ms; "
+          f"load average {load} on {os.cpu_count()} cores)")
+    for candidates in sorted({250, 500, 1000, 2000, config.candidate_actions}):
+        agent = WINFlowNetsAgent(config.replace(candidate_actions=candidates), STATE_DIM, ACTION_DIM)
+        for deterministic in (False, True):
+            wall, cpu = act_latencies(agent, args.calls, deterministic)
+            label = "argmax" if deterministic else "sample"
+            marker = "  <- default M" if candidates == config.candidate_actions else ""
+            print(f"  M={candidates:5d} {label}: wall p50 {np.percentile(wall, 50):.3f} p99 {np.percentile(wall, 99):.3f}"
+                  f" | CPU p50 {np.percentile(cpu, 50):.3f} p99 {np.percentile(cpu, 99):.3f}{marker}")
+
+
+# ------------------------------------------------------------------------------------ memory
+def rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
+
+
+def memory_child(transitions: int, episodes: int, save_to: str | None) -> None:
+    """Runs in its own process: a default agent, its buffer filled with `transitions`, then training."""
+    torch.set_num_threads(1)
+    config = default_config().replace(warmup_steps=0)
+    agent = WINFlowNetsAgent(config, STATE_DIM, ACTION_DIM)
+    print(f"  after imports + agent      : max RSS {rss_mb():7.1f} MB")
+    rng = np.random.default_rng(0)
+    buffer = agent.flow_buffer
+    chunk = rng.standard_normal((50, STATE_DIM)).astype(np.float32)
+    action = rng.uniform(-1, 1, (50, ACTION_DIM)).astype(np.float32)
+    for index in range(transitions):
+        step = index % 50
+        buffer.add(chunk[step], action[step], -0.5, chunk[(step + 1) % 50], 0.2, step == 49)
+        if step == 49:
+            buffer.close_episode()
+    print(f"  buffer filled ({buffer.size} transitions, {buffer.episodes} episodes): max RSS {rss_mb():7.1f} MB")
+    env = make_env(seed=0)
+    started = time.perf_counter()
+    for _ in range(episodes):
+        run_episode(env, agent)
+    print(f"  after {episodes} training episodes ({time.perf_counter() - started:.1f} s): max RSS {rss_mb():7.1f} MB")
+    if save_to:
+        agent.save(save_to)
+        size = Path(save_to).stat().st_size / 2**20
+        print(f"  after saving a checkpoint ({size:.0f} MB): max RSS {rss_mb():7.1f} MB")
+
+
+def load_child(path: str, episodes: int) -> None:
+    """Runs in its own process: load the checkpoint memory_child saved, then keep training."""
+    torch.set_num_threads(1)
+    agent = WINFlowNetsAgent.load(path)
+    print(f"  fresh process, checkpoint loaded ({agent.buffer_size} transitions): max RSS {rss_mb():7.1f} MB")
+    env = make_env(seed=1)
+    for _ in range(episodes):
+        run_episode(env, agent)
+    print(f"  after {episodes} more training episodes: max RSS {rss_mb():7.1f} MB")
+
+
+def bench_memory(args: argparse.Namespace) -> None:
+    print(f"peak memory of a training run with a {args.transitions}-transition buffer (child processes)")
+    command = [sys.executable, __file__, "memory-child", "--transitions", str(args.transitions),
+               "--episodes", str(args.episodes)]
+    if args.save_to:
+        command += ["--save-to", args.save_to]
+    subprocess.run(command, check=True)
+    if args.save_to:
+        subprocess.run([sys.executable, __file__, "load-child", args.save_to, "--episodes", str(args.episodes)], check=True)
+
+
+# ------------------------------------------------------------------------------------ learning
+def learning_run(job: tuple[str, dict[str, Any], int, int, int]) -> dict[str, Any]:
+    """Train one config with one seed; evaluate (10 deterministic episodes) every eval_every steps."""
+    name, values, seed, steps, eval_every = job
+    torch.set_num_threads(1)
+    config = WINFlowNetsConfig.from_dict({**values, "seed": seed})
+    env, eval_env = make_env(seed=seed), make_env(seed=EVAL_SEED)
+    agent = WINFlowNetsAgent(config, STATE_DIM, ACTION_DIM)
+    curve, started, next_eval = [], time.perf_counter(), eval_every
+    while agent.env_steps < steps:
+        run_episode(env, agent)
+        if agent.env_steps >= next_eval:
+            mean, _ = evaluate(eval_env, agent, episodes=10, seed=EVAL_SEED)
+            curve.append((agent.env_steps, mean))
+            next_eval += eval_every
+    seconds = time.perf_counter() - started
+    print(f"  {name} seed {seed}: last evals {[round(m, 2) for _, m in curve[-3:]]} ({seconds:.0f} s)", flush=True)
+    return {"name": name, "seed": seed, "curve": curve, "seconds": seconds}
+
+
+def reference_returns() -> dict[str, float]:
+    """Returns of two fixed policies on the evaluation episodes, for scale: zero torque and uniform random."""
+    env, rng, result = make_env(seed=EVAL_SEED), np.random.default_rng(0), {}
+    for label, policy in (("zero action", lambda: np.zeros(ACTION_DIM, np.float32)),
+                          ("uniform random", lambda: rng.uniform(-1, 1, ACTION_DIM).astype(np.float32))):
+        returns = []
+        for index in range(10):
+            env.reset(seed=EVAL_SEED + index)
+            total, done = 0.0, False
+            while not done:
+                _, reward, terminated, truncated, _ = env.step(policy())
+                total, done = total + reward, terminated or truncated
+            returns.append(total)
+        result[label] = float(np.mean(returns))
+    return result
+
+
+def bench_compare(args: argparse.Namespace) -> None:
+    configs = [parse_config(spec) for spec in (args.config or ["default:"])]
+    jobs = [(name, config.to_dict(), seed, args.steps, args.eval_every) for name, config in configs for seed in args.seeds]
+    print(f"learning comparison: {args.steps} env steps, seeds {args.seeds}, evaluation every {args.eval_every} steps "
+          f"(10 deterministic episodes, dense Reacher-v5 return), {args.jobs} process(es)")
+    for label, value in reference_returns().items():
+        print(f"  reference, {label}: {value:.2f}")
+    if args.jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+            runs = pool.map(learning_run, jobs)
+    else:
+        runs = [learning_run(job) for job in jobs]
+    base = default_config().to_dict()
+    print(f"{'config':24s} {'final (mean last 3 evals)':>28s} {'mean over curve':>18s} {'s/run':>7s}  changes")
+    for name, config in configs:
+        mine = [run for run in runs if run["name"] == name]
+        finals = [statistics.fmean(m for _, m in run["curve"][-3:]) for run in mine]
+        areas = [statistics.fmean(m for _, m in run["curve"]) for run in mine]
+        spread = statistics.pstdev(finals) if len(finals) > 1 else 0.0
+        changes = {key: value for key, value in config.to_dict().items() if base[key] != value and key != "seed"}
+        print(f"{name:24s} {statistics.fmean(finals):18.2f} +- {spread:5.2f} {statistics.fmean(areas):18.2f} "
+              f"{statistics.fmean(run['seconds'] for run in mine):7.0f}  {changes}")
+    if args.out:
+        Path(args.out).write_text(json.dumps(runs, indent=1))
+        print(f"curves written to {args.out}")
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True)
+    throughput = commands.add_parser("throughput")
+    latency = commands.add_parser("latency")
+    memory = commands.add_parser("memory")
+    every = commands.add_parser("all")
+    for sub in (throughput, every):
+        sub.add_argument("--warmup-steps", type=int, default=1000)
+        sub.add_argument("--dual-steps", type=int, default=3000)
+        sub.add_argument("--sac-steps", type=int, default=3000)
+    for sub in (latency, every):
+        sub.add_argument("--calls", type=int, default=5000)
+    for sub in (memory, every):
+        sub.add_argument("--transitions", type=int, default=1_000_000)
+        sub.add_argument("--episodes", type=int, default=5)
+        sub.add_argument("--save-to", default=None, help="also save a checkpoint there and report the RSS after it")
+    child = commands.add_parser("memory-child")
+    child.add_argument("--transitions", type=int, required=True)
+    child.add_argument("--episodes", type=int, required=True)
+    child.add_argument("--save-to", default=None)
+    loader = commands.add_parser("load-child")
+    loader.add_argument("path")
+    loader.add_argument("--episodes", type=int, required=True)
+    compare = commands.add_parser("compare")
+    compare.add_argument("--steps", type=int, default=20_000)
+    compare.add_argument("--eval-every", type=int, default=2_000)
+    compare.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    compare.add_argument("--config", action="append", help="name:field=value,... (changes to config/winflownets.yaml)")
+    compare.add_argument("--jobs", type=int, default=1)
+    compare.add_argument("--out", default=None, help="write every curve as JSON")
+    args = parser.parse_args()
+    if args.command == "memory-child":
+        memory_child(args.transitions, args.episodes, args.save_to)
+    elif args.command == "load-child":
+        load_child(args.path, args.episodes)
+    elif args.command == "compare":
+        bench_compare(args)
+    else:
+        if args.command in ("throughput", "all"):
+            bench_throughput(args)
+        if args.command in ("latency", "all"):
+            bench_latency(args)
+        if args.command in ("memory", "all"):
+            bench_memory(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,273 @@
+"""WINFlowNetsAgent: phases and variants, learning-rate ramp, input checks, seeding, actors, training switch."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from sim_bridge.gym_env import make_env
+from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
+from winflow_ros.flownets.trainer import evaluate, run_episode
+
+SMALL = WINFlowNetsConfig(
+    flow_hidden=16, retrieval_hidden=16, retrieval_layers=2, candidate_actions=64, flow_actions=4,
+    flow_batch_episodes=2, retrieval_batch_size=32, retrieval_updates_per_episode=2, buffer_capacity=5_000,
+    warmup_steps=100, pretrain_steps=100, pretrain_updates=5,
+)
+
+
+def small(**changes) -> WINFlowNetsConfig:
+    return SMALL.replace(**changes)
+
+
+def parameters(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def same(first: list[torch.Tensor], second: list[torch.Tensor]) -> bool:
+    return all(torch.equal(a, b) for a, b in zip(first, second, strict=True))
+
+
+def test_winflownets_warmup_then_dual_with_ramped_retrieval_lr():
+    config = small(warmup_steps=120, retrieval_lr_start=1e-5, retrieval_lr=1e-3)
+    agent = WINFlowNetsAgent(config, 10, 2)
+    env = make_env(seed=0)
+    assert (agent.phase, agent.retrieval_lr) == ("warmup", 1e-5)
+    flow_before = parameters(agent.flow)
+    results = [run_episode(env, agent) for _ in range(4)]
+    # Episodes of 50 steps: the switch comes at the first episode end at or past 120 steps (150).
+    assert [r.phase for r in results] == ["warmup", "warmup", "warmup", "dual"]
+    assert agent.phase == "dual" and agent.env_steps == 200 and agent.episodes == 4
+    # The ramp uses the step count at each episode's start: 0, 50, 100 of 120 steps.
+    expected = [1e-5 + (1e-3 - 1e-5) * steps / 120 for steps in (0, 50, 100)]
+    assert [r.losses["retrieval_lr"] for r in results[:3]] == pytest.approx(expected)
+    assert results[3].losses["retrieval_lr"] == agent.retrieval_lr == pytest.approx(1e-3)  # dual: retrieval_lr
+    assert [r.losses["flow_loss"] is None for r in results] == [True, True, True, False]
+    assert all(r.losses["retrieval_loss"] is not None for r in results)
+    assert not same(flow_before, parameters(agent.flow))
+
+
+def test_warmup_actions_are_uniform_and_f_is_untouched():
+    agent = WINFlowNetsAgent(small(warmup_steps=10_000), 10, 2)
+    env = make_env(seed=1)
+    flow_before, retrieval_before = parameters(agent.flow), parameters(agent.retrieval)
+    obs, _ = env.reset(seed=1)
+    actions = np.array([agent.act(obs) for _ in range(4000)])
+    assert actions.dtype == np.float32 and actions.shape == (4000, 2)
+    assert np.all(np.abs(actions) <= 1.0)
+    histogram, _ = np.histogram(actions[:, 0], bins=4, range=(-1, 1))
+    assert np.all(np.abs(histogram - 1000) < 150)  # uniform: 1000 per quarter, a few sigma
+    for _ in range(2):
+        run_episode(env, agent)
+    assert same(flow_before, parameters(agent.flow))
+    assert not same(retrieval_before, parameters(agent.retrieval))
+
+
+def test_v1_trains_both_networks_from_the_first_episode():
+    agent = WINFlowNetsAgent(small(variant="winflownets_v1"), 10, 2)
+    assert agent.phase == "dual" and agent.retrieval_lr == SMALL.retrieval_lr
+    result = run_episode(make_env(seed=0), agent)
+    assert result.phase == "dual" and result.losses["flow_loss"] is not None and result.losses["retrieval_loss"] is not None
+
+
+def test_cflownets_pretrains_g_on_its_own_data_then_freezes_it():
+    agent = WINFlowNetsAgent(small(variant="cflownets", pretrain_steps=100, pretrain_updates=7), 10, 2)
+    env = make_env(seed=0)
+    results = [run_episode(env, agent) for _ in range(2)]
+    assert [r.phase for r in results] == ["pretrain", "pretrain"]
+    assert results[0].losses["retrieval_loss"] is None and results[1].losses["retrieval_loss"] is not None
+    # Pretrain transitions are G's data, not F's experience, and not counted as env steps.
+    assert (agent.phase, agent.env_steps, agent.episodes, agent.pretrain_env_steps) == ("dual", 0, 0, 100)
+    assert agent.retrieval_updates == 7 and agent.retrieval_frozen
+    assert agent.retrieval_buffer.size == 100 and agent.flow_buffer.size == 0
+    frozen = parameters(agent.retrieval)
+    flow_before = parameters(agent.flow)
+    later = [run_episode(env, agent) for _ in range(3)]
+    assert all(r.losses["retrieval_loss"] is None and r.losses["flow_loss"] is not None for r in later)
+    assert same(frozen, parameters(agent.retrieval))
+    assert not same(flow_before, parameters(agent.flow))
+    assert agent.env_steps == 150 and agent.flow_buffer.size == 150 and agent.retrieval_buffer.size == 100
+
+
+def test_v2_keeps_g_on_the_warmup_buffer_and_f_on_its_own():
+    agent = WINFlowNetsAgent(small(variant="winflownets_v2", warmup_steps=100), 10, 2)
+    env = make_env(seed=0)
+    for _ in range(2):
+        run_episode(env, agent)
+    assert agent.phase == "dual" and agent.retrieval_buffer.size == 100 and agent.flow_buffer.size == 0
+    warmup_data = agent.retrieval_buffer.obs[:100].copy()
+    for _ in range(2):
+        result = run_episode(env, agent)
+        assert result.losses["flow_loss"] is not None and result.losses["retrieval_loss"] is not None
+    assert agent.retrieval_buffer.size == 100 and agent.flow_buffer.size == 100
+    assert agent.retrieval_buffer is not agent.flow_buffer
+    assert np.array_equal(agent.retrieval_buffer.obs[:100], warmup_data)
+    assert agent.buffer_size == 200
+
+
+def test_shared_buffer_for_winflownets():
+    agent = WINFlowNetsAgent(small(warmup_steps=50), 10, 2)
+    for _ in range(2):
+        run_episode(make_env(seed=0), agent)
+    assert agent.retrieval_buffer is agent.flow_buffer and agent.buffer_size == 100
+
+
+def test_same_seed_same_training_and_different_seed_differs():
+    def train(seed: int) -> list[torch.Tensor]:
+        agent = WINFlowNetsAgent(small(seed=seed, warmup_steps=50), 10, 2)
+        env = make_env(seed=3)
+        for episode in range(3):
+            run_episode(env, agent, seed=episode)
+        return parameters(agent.flow) + parameters(agent.retrieval)
+
+    assert same(train(5), train(5))
+    assert not same(train(5), train(6))
+
+
+def test_evaluation_does_not_shift_the_training_stream():
+    def train(evaluate_between: bool) -> list[torch.Tensor]:
+        agent = WINFlowNetsAgent(small(warmup_steps=50), 10, 2)
+        env = make_env(seed=3)
+        for episode in range(3):
+            run_episode(env, agent, seed=episode)
+            if evaluate_between:
+                evaluate(make_env(seed=9), agent, episodes=1, seed=9)
+        return parameters(agent.flow)
+
+    assert same(train(False), train(True))
+
+
+def test_deterministic_action_is_the_argmax_over_candidates():
+    agent = WINFlowNetsAgent(small(variant="winflownets_v1", candidate_actions=4096, flow_layers=1), 10, 2)
+    with torch.no_grad():  # log F(s, a) = 5 relu(a_0 + 2) + bias: grows with a_0
+        agent.flow.action_in.weight.copy_(torch.tensor([[1.0, 0.0]] + [[0.0, 0.0]] * 15))
+        agent.flow.state_in.weight.zero_()
+        agent.flow.state_in.bias.copy_(torch.tensor([2.0] + [0.0] * 15))
+        agent.flow.body[-1].weight.copy_(torch.tensor([[5.0] + [0.0] * 15]))
+    obs = np.zeros(10)
+    best = agent.act(obs, deterministic=True)
+    assert best[0] > 0.98
+    draws = np.array([agent.act(obs) for _ in range(300)])
+    assert 0.5 < draws[:, 0].mean() < 0.98         # sampled in proportion to exp F: skewed, not the argmax
+
+
+def test_bad_inputs_are_refused_and_change_nothing():
+    agent = WINFlowNetsAgent(SMALL, 10, 2)
+    good = np.zeros(10)
+    for args in [
+        (np.zeros(9), np.zeros(2), 0.0, good, False, 0.1),
+        (good, np.array([np.nan, 0.0]), 0.0, good, False, 0.1),
+        (good, np.array([1.5, 0.0]), 0.0, good, False, 0.1),
+        (good, np.zeros(2), float("inf"), good, False, 0.1),
+        (good, np.zeros(2), 0.0, good, "yes", 0.1),
+        (good, np.zeros(2), 0.0, good, False, -1.0),
+        (good, np.zeros(2), 0.0, np.full(10, np.inf), False, 0.1),
+    ]:
+        with pytest.raises(ValueError):
+            agent.observe(*args)
+    assert agent.buffer_size == 0 and agent.env_steps == 0
+    with pytest.raises(ValueError, match="obs must have shape"):
+        agent.act(np.zeros(3))
+    with pytest.raises(ValueError, match="finite"):
+        agent.act(np.full(10, np.nan))
+    with pytest.raises(ValueError, match="state_dim"):
+        WINFlowNetsAgent(SMALL, 0, 2)
+
+
+def test_observing_past_an_episode_end_needs_end_episode():
+    agent = WINFlowNetsAgent(SMALL, 10, 2)
+    obs = np.zeros(10)
+    agent.observe(obs, np.zeros(2), -0.1, obs, True, 0.1)
+    with pytest.raises(RuntimeError, match="end_episode"):
+        agent.observe(obs, np.zeros(2), -0.1, obs, False, 0.1)
+    agent.end_episode()
+    agent.observe(obs, np.zeros(2), -0.1, obs, False, 0.1)
+    assert agent.env_steps == 2
+
+
+def test_set_training_false_acts_only():
+    agent = WINFlowNetsAgent(small(warmup_steps=50), 10, 2)
+    env = make_env(seed=0)
+    run_episode(env, agent)
+    obs = np.zeros(10)
+    agent.observe(obs, np.zeros(2), -0.1, obs, False, 0.1)  # an episode in progress ...
+    agent.set_training(False)                               # ... is dropped, not closed
+    before = (agent.buffer_size, agent.env_steps, agent.episodes, parameters(agent.flow), parameters(agent.retrieval))
+    agent.observe(obs, np.zeros(2), -0.1, obs, True, 0.1)
+    losses = agent.end_episode()
+    assert losses["flow_loss"] is None and losses["retrieval_loss"] is None
+    run_episode(env, agent, training=True)
+    after = (agent.buffer_size, agent.env_steps, agent.episodes, parameters(agent.flow), parameters(agent.retrieval))
+    assert before[:3] == (50, 51, 1) and after[:3] == before[:3]
+    assert same(before[3], after[3]) and same(before[4], after[4])
+    agent.set_training(True)
+    run_episode(env, agent)
+    assert agent.flow_buffer.episodes == 2 and agent.buffer_size == 100
+    with pytest.raises(ValueError, match="bool"):
+        agent.set_training(1)
+
+
+def test_actor_acts_on_its_own_copy_until_synced():
+    agent = WINFlowNetsAgent(small(variant="winflownets_v1"), 10, 2)
+    actor = agent.make_actor()
+    env = make_env(seed=0)
+    obs, _ = env.reset(seed=0)
+    copy_before = parameters(actor._flow)
+    run_episode(env, agent)
+    assert same(copy_before, parameters(actor._flow))                 # training did not touch the actor's network
+    actor.sync_from(agent)
+    assert same(parameters(actor._flow), parameters(agent.flow))
+    assert actor.act(obs, deterministic=False).shape == (2,)
+    # The actor's own generator: acting with it leaves the agent's stream where it was.
+    twin = WINFlowNetsAgent(small(variant="winflownets_v1"), 10, 2)
+    run_episode(make_env(seed=0), twin)
+    for _ in range(10):
+        actor.act(obs)
+    assert np.array_equal(agent.act(obs), twin.act(obs))
+
+
+def test_actor_follows_the_phase():
+    agent = WINFlowNetsAgent(small(warmup_steps=50), 10, 2)
+    actor = agent.make_actor()          # taken in warm-up
+    run_episode(make_env(seed=0), agent)
+    assert agent.phase == "dual"
+    with torch.no_grad():               # a sharp F: log F = 50 h_0, so its sampler is far from uniform
+        agent.flow.body[-1].bias.fill_(0.0)
+        agent.flow.body[-1].weight.zero_()
+        agent.flow.body[-1].weight[0, 0] = 50.0
+    obs = np.zeros(10)
+    warm = np.array([actor.act(obs) for _ in range(400)])
+    actor.sync_from(agent)
+    dual = np.array([actor.act(obs) for _ in range(400)])
+    assert warm.std(axis=0).min() > 0.5                   # uniform: std 1/sqrt(3)
+    assert dual.std(axis=0).min() < 0.35                  # concentrated along the direction F rewards
+
+
+def test_config_of_a_running_agent_changes_only_runtime_fields():
+    agent = WINFlowNetsAgent(SMALL, 10, 2)
+    agent.config = SMALL.replace(flow_actions=8, reward_temperature=0.5)
+    assert agent.config.flow_actions == 8
+    with pytest.raises(ValueError, match="flow_hidden cannot change"):
+        agent.config = SMALL.replace(flow_hidden=32)
+    assert agent.config.flow_hidden == SMALL.flow_hidden
+
+
+def test_core_imports_neither_ros_nor_gymnasium():
+    import subprocess
+    import sys
+
+    code = ("import sys, winflow_ros.flownets; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('rclpy', 'gymnasium', 'rosbags') or m.endswith('_msgs')]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_evaluate_reports_mean_and_std_of_deterministic_returns():
+    agent = WINFlowNetsAgent(small(variant="winflownets_v1"), 10, 2)
+    twin = WINFlowNetsAgent(small(variant="winflownets_v1"), 10, 2)
+    mean, std = evaluate(make_env(), agent, episodes=3, seed=20)
+    assert (mean, std) == evaluate(make_env(), twin, episodes=3, seed=20)   # seeded env and candidates
+    assert mean < 0 and std > 0
+    assert agent.env_steps == 0 and agent.buffer_size == 0
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate(make_env(), agent, episodes=0)

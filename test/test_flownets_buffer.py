@@ -1,0 +1,110 @@
+"""EpisodeReplayBuffer: whole episodes in preallocated float32 arrays, ring eviction, padding, state round trip."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from winflow_ros.flownets.buffer import EpisodeReplayBuffer
+
+
+def _fill(buffer: EpisodeReplayBuffer, lengths: list[int], first_id: int = 0) -> int:
+    """Episodes whose transitions carry (episode id, step) in obs[0:2] and the step's reward = id."""
+    episode_id = first_id
+    for length in lengths:
+        for step in range(length):
+            obs = np.array([episode_id, step, 0.0], np.float32)
+            buffer.add(obs, np.array([step / 10.0], np.float32), float(episode_id), obs + 1.0, 0.1 * step, step == length - 1)
+        buffer.close_episode()
+        episode_id += 1
+    return episode_id
+
+
+def test_arrays_are_preallocated_float32_and_small_for_a_million_transitions():
+    buffer = EpisodeReplayBuffer(1_000_000, state_dim=10, action_dim=2)
+    arrays = [buffer.obs, buffer.action, buffer.reward, buffer.next_obs, buffer.distance]
+    assert all(array.dtype == np.float32 and len(array) == 1_000_000 for array in arrays)
+    total = sum(a.nbytes for a in vars(buffer).values() if isinstance(a, np.ndarray))
+    assert total < 150 * 2**20  # about 109 MB for Reacher's 10 + 2 dimensions
+
+
+def test_sampled_episodes_are_whole_ordered_and_padded():
+    buffer = EpisodeReplayBuffer(100, state_dim=3, action_dim=1)
+    _fill(buffer, [3, 5])
+    batch = buffer.sample_episodes(64, np.random.default_rng(0))
+    assert batch.obs.shape == (64, 5, 3) and batch.mask.shape == (64, 5)
+    lengths = batch.mask.sum(axis=1)
+    assert set(lengths.tolist()) == {3, 5}
+    for row in range(64):
+        n = lengths[row]
+        ids = batch.obs[row, :n, 0]
+        assert np.all(ids == ids[0]) and np.array_equal(batch.obs[row, :n, 1], np.arange(n))
+        assert np.array_equal(batch.next_obs[row, :n], batch.obs[row, :n] + 1.0)
+        assert batch.terminal[row].tolist() == [t == n - 1 for t in range(5)]
+        # a_{t+1} for every step but the last, zeros there and in the padding
+        assert np.allclose(batch.next_action[row, : n - 1, 0], np.arange(1, n) / 10.0)
+        assert np.all(batch.next_action[row, n - 1:] == 0.0)
+        assert np.allclose(batch.distance[row, :n], 0.1 * np.arange(n))
+        assert np.all(np.isfinite(batch.obs[row]))
+
+
+def test_ring_drops_the_oldest_episode_when_its_start_is_overwritten():
+    buffer = EpisodeReplayBuffer(10, state_dim=3, action_dim=1)
+    _fill(buffer, [4, 4])            # episodes 0 and 1: slots 0..7
+    assert (buffer.episodes, buffer.size) == (2, 8)
+    _fill(buffer, [4], first_id=2)   # slots 8, 9, 0, 1: overwrites episode 0's start
+    assert (buffer.episodes, buffer.size) == (2, 10)
+    batch = buffer.sample_episodes(200, np.random.default_rng(1))
+    seen = set(batch.obs[:, 0, 0].tolist())
+    assert seen == {1.0, 2.0}
+    wrapped = batch.obs[batch.obs[:, 0, 0] == 2.0][0]
+    assert np.array_equal(wrapped[:, 1], np.arange(4))  # the episode that wraps around reads in order
+    # Single transitions: every slot holds data, including episode 0's tail (slots 2, 3).
+    obs, _, _ = buffer.sample_transitions(500, np.random.default_rng(2))
+    assert set(obs[:, 0].tolist()) == {0.0, 1.0, 2.0}
+
+
+def test_episode_longer_than_capacity_is_refused():
+    buffer = EpisodeReplayBuffer(3, state_dim=3, action_dim=1)
+    obs = np.zeros(3, np.float32)
+    for _ in range(3):
+        buffer.add(obs, np.zeros(1, np.float32), 0.0, obs, 0.0, False)
+    with pytest.raises(ValueError, match="longer than the buffer capacity"):
+        buffer.add(obs, np.zeros(1, np.float32), 0.0, obs, 0.0, False)
+
+
+def test_empty_buffer_sampling_is_refused():
+    buffer = EpisodeReplayBuffer(10, state_dim=3, action_dim=1)
+    with pytest.raises(ValueError, match="empty"):
+        buffer.sample_transitions(1, np.random.default_rng(0))
+    _fill(buffer, [2])
+    buffer.add(np.zeros(3, np.float32), np.zeros(1, np.float32), 0.0, np.zeros(3, np.float32), 0.0, False)
+    assert buffer.open_length == 1
+    fresh = EpisodeReplayBuffer(10, state_dim=3, action_dim=1)
+    fresh.add(np.zeros(3, np.float32), np.zeros(1, np.float32), 0.0, np.zeros(3, np.float32), 0.0, False)
+    with pytest.raises(ValueError, match="without a complete episode"):
+        fresh.sample_episodes(1, np.random.default_rng(0))
+
+
+def test_discarding_the_open_episode_frees_its_slots():
+    buffer = EpisodeReplayBuffer(10, state_dim=3, action_dim=1)
+    _fill(buffer, [3])
+    obs = np.full(3, 9.0, np.float32)
+    buffer.add(obs, np.zeros(1, np.float32), 0.0, obs, 0.0, False)
+    buffer.discard_open_episode()
+    assert (buffer.size, buffer.open_length, buffer.episodes) == (3, 0, 1)
+    _fill(buffer, [2], first_id=5)
+    assert buffer.obs[3, 0] == 5.0
+
+
+def test_state_dict_round_trip_continues_identically():
+    original = EpisodeReplayBuffer(10, state_dim=3, action_dim=1)
+    _fill(original, [4, 4, 4])  # wrapped: episode 0 dropped
+    copy = EpisodeReplayBuffer(10, state_dim=3, action_dim=1)
+    copy.load_state_dict(original.state_dict())
+    for buffer in (original, copy):
+        _fill(buffer, [3], first_id=7)
+    first = original.sample_episodes(20, np.random.default_rng(5))
+    second = copy.sample_episodes(20, np.random.default_rng(5))
+    assert all(np.array_equal(getattr(first, name), getattr(second, name)) for name in first.__dataclass_fields__)
+    with pytest.raises(ValueError, match="capacity"):
+        EpisodeReplayBuffer(11, state_dim=3, action_dim=1).load_state_dict(original.state_dict())

@@ -1,0 +1,123 @@
+"""WINFlowNetsConfig: defaults file == dataclass, every field validated, dict/YAML round trips."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from winflow_ros.flownets import RUNTIME_FIELDS, WINFlowNetsConfig
+
+DEFAULTS_FILE = Path(__file__).resolve().parents[1] / "config" / "winflownets.yaml"
+
+# For every field: values it must refuse (a wrong type and, where it has one, a value outside its range).
+BAD_VALUES = {
+    "variant": ["winflownet", 3],
+    "seed": [-1, 2**31, 1.5, "0", True],
+    "flow_reward": ["dense", None],
+    "reward_temperature": [0.0, -1.0, float("nan"), float("inf"), "0.1"],
+    "sparse_reward_min": [0.0, 1.5, None],
+    "flow_reward_scale": [0.0, -2.0],
+    "flow_eps": [0.0, -1e-9],
+    "candidate_actions": [0, 1.0, 1_000_001],
+    "flow_actions": [0, 2.5],
+    "flow_hidden": [0, "128"],
+    "flow_layers": [0, 17],
+    "retrieval_hidden": [0, None],
+    "retrieval_layers": [0, 17],
+    "flow_lr": [0.0, 1.5, "3e-4"],
+    "retrieval_lr": [0.0, 2.0],
+    "retrieval_lr_start": [0.0, 2.0],
+    "flow_batch_episodes": [0, 3.0],
+    "flow_updates_per_episode": [-1, False],
+    "retrieval_batch_size": [0, 1e3],
+    "retrieval_updates_per_episode": [-1],
+    "buffer_capacity": [0, 10**9],
+    "warmup_steps": [-1, 1.0],
+    "pretrain_steps": [0],
+    "pretrain_updates": [-1],
+}
+
+
+def test_defaults_file_equals_dataclass_defaults():
+    assert WINFlowNetsConfig.from_yaml(DEFAULTS_FILE) == WINFlowNetsConfig()
+    # Every field is written out (not merely left to its default).
+    import yaml
+
+    assert set(yaml.safe_load(DEFAULTS_FILE.read_text())) == {f.name for f in dataclasses.fields(WINFlowNetsConfig)}
+
+
+def test_every_field_has_bad_values_listed():
+    assert set(BAD_VALUES) == {f.name for f in dataclasses.fields(WINFlowNetsConfig)}
+
+
+@pytest.mark.parametrize(("name", "value"), [(name, value) for name, values in BAD_VALUES.items() for value in values])
+def test_bad_value_is_refused_naming_the_field(name, value):
+    with pytest.raises(ValueError, match=rf"^{name} must be "):
+        WINFlowNetsConfig(**{name: value})
+    with pytest.raises(ValueError, match=name):
+        WINFlowNetsConfig().replace(**{name: value})
+
+
+def test_message_states_the_allowed_range():
+    with pytest.raises(ValueError, match=r"flow_layers must be an int in \[1, 16\], got 0"):
+        WINFlowNetsConfig(flow_layers=0)
+    with pytest.raises(ValueError, match=r"reward_temperature must be a float in \(0, inf\)"):
+        WINFlowNetsConfig(reward_temperature=0.0)
+    with pytest.raises(ValueError, match=r"variant must be one of 'winflownets', 'cflownets'"):
+        WINFlowNetsConfig(variant="sac")
+
+
+def test_retrieval_lr_start_may_not_exceed_retrieval_lr():
+    with pytest.raises(ValueError, match="retrieval_lr_start must be at most retrieval_lr"):
+        WINFlowNetsConfig(retrieval_lr=1e-4, retrieval_lr_start=1e-3)
+
+
+def test_int_accepted_for_float_field_and_stored_as_float():
+    config = WINFlowNetsConfig(reward_temperature=1)
+    assert config.reward_temperature == 1.0 and isinstance(config.reward_temperature, float)
+
+
+def test_dict_round_trip_and_unknown_keys_refused():
+    config = WINFlowNetsConfig(variant="cflownets", seed=7, flow_actions=8)
+    assert WINFlowNetsConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ValueError, match="unknown config field.*flow_action\\b"):
+        WINFlowNetsConfig.from_dict({"flow_action": 3})
+    with pytest.raises(ValueError, match="unknown config field.*colour"):
+        config.replace(colour="red")
+    with pytest.raises(ValueError, match="must be a mapping"):
+        WINFlowNetsConfig.from_dict([("seed", 1)])
+
+
+def test_replace_is_a_validated_copy():
+    base = WINFlowNetsConfig()
+    changed = base.replace(variant="winflownets_v2", seed=3)
+    assert (changed.variant, changed.seed) == ("winflownets_v2", 3)
+    assert base == WINFlowNetsConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        base.seed = 4  # type: ignore[misc]
+
+
+def test_yaml_partial_file_and_errors(tmp_path):
+    partial = tmp_path / "partial.yaml"
+    partial.write_text("variant: winflownets_v1\nflow_actions: 16\n")
+    assert WINFlowNetsConfig.from_yaml(partial) == WINFlowNetsConfig(variant="winflownets_v1", flow_actions=16)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("flow_lr: -1.0\n")
+    with pytest.raises(ValueError, match=r"bad.yaml: flow_lr must be a float in \(0, 1\]"):
+        WINFlowNetsConfig.from_yaml(bad)
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("flow_lr: [1, \n")
+    with pytest.raises(ValueError, match="not valid YAML"):
+        WINFlowNetsConfig.from_yaml(broken)
+    listing = tmp_path / "list.yaml"
+    listing.write_text("- 1\n- 2\n")
+    with pytest.raises(ValueError, match="must be a mapping"):
+        WINFlowNetsConfig.from_yaml(listing)
+
+
+def test_field_rules_describe_every_field():
+    rules = WINFlowNetsConfig.field_rules()
+    assert set(rules) == {f.name for f in dataclasses.fields(WINFlowNetsConfig)}
+    assert rules["candidate_actions"] == "an int in [1, 1000000]"
+    assert RUNTIME_FIELDS <= set(rules)

@@ -1,0 +1,137 @@
+"""The flow-matching loss and the retrieval MSE against hand computations; finiteness for huge flows."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from winflow_ros.flownets.losses import (
+    flow_matching_loss,
+    flow_reward,
+    log_inflow,
+    log_outflow,
+    retrieval_loss,
+    trajectory_loss,
+)
+from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork
+
+
+def test_log_inflow_and_outflow_by_hand():
+    edges = torch.tensor([[0.0, math.log(2.0)], [math.log(3.0), -1.0]])
+    # log(eps + e^0 + 2) with eps = 0.5, and log(0.5 + 3 + e^-1)
+    assert torch.allclose(log_inflow(edges, eps=0.5), torch.tensor([math.log(3.5), math.log(3.5 + math.exp(-1.0))]))
+    log_reward = torch.tensor([math.log(4.0), -math.inf])
+    terminal = torch.tensor([True, False])
+    expected = torch.tensor([math.log(0.5 + 4.0), math.log(0.5 + 0.0 + 3.0 + math.exp(-1.0))])
+    assert torch.allclose(log_outflow(edges, log_reward, terminal, eps=0.5), expected)
+    # A non-terminal state with a reward: eps + lambda R + the edges.
+    both = log_outflow(edges[:1], torch.tensor([math.log(4.0)]), torch.tensor([False]), eps=0.5)
+    assert torch.allclose(both, torch.tensor([math.log(0.5 + 4.0 + 1.0 + 2.0)]))
+
+
+def test_trajectory_loss_sums_over_steps_and_averages_over_trajectories():
+    inflow = torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 5.0]])
+    outflow = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 0.0]])
+    mask = torch.tensor([[True, True, True], [True, True, False]])
+    # trajectory 1: 1 + 4 + 9 = 14; trajectory 2: 1 + 1 (third step is padding) = 2; mean 8
+    assert float(trajectory_loss(inflow, outflow, mask)) == pytest.approx(8.0)
+
+
+def test_flow_reward_transforms():
+    reward = torch.tensor([-0.2, -0.5, -0.1])
+    distance = torch.tensor([0.3, 0.05, 1.5])
+    terminal = torch.tensor([False, True, True])
+    sparse = flow_reward("sparse_terminal", reward, distance, terminal, temperature=0.1, minimum=0.01)
+    assert torch.allclose(sparse, torch.tensor([0.0, 0.95, 0.01]))
+    dense = flow_reward("exp_dense", reward, distance, terminal, temperature=0.5, minimum=0.01)
+    assert torch.allclose(dense, torch.exp(reward / 0.5))
+    with pytest.raises(ValueError, match="flow_reward"):
+        flow_reward("log", reward, distance, terminal, 1.0, 0.01)
+
+
+def _tiny_networks() -> tuple[FlowNetwork, RetrievalNetwork]:
+    torch.manual_seed(3)
+    return FlowNetwork(2, 1, hidden=4, layers=1), RetrievalNetwork(2, 1, hidden=4, layers=1)
+
+
+def test_flow_matching_loss_equals_a_loop_over_states_and_edges():
+    """An independent, scalar re-computation of eq. F_loss (python loops, math.exp/log) on 2 short episodes."""
+    flow, retrieval = _tiny_networks()
+    rng = np.random.default_rng(0)
+    batch, length, K, eps, lam = 2, 3, 2, 0.7, 2.5
+    obs = torch.tensor(rng.normal(size=(batch, length, 2)), dtype=torch.float32)
+    action = torch.tensor(rng.uniform(-1, 1, (batch, length, 1)), dtype=torch.float32)
+    next_obs = torch.tensor(rng.normal(size=(batch, length, 2)), dtype=torch.float32)
+    next_action = torch.cat([action[:, 1:], torch.zeros(batch, 1, 1)], dim=1)
+    reward = torch.tensor([[0.2, 0.4, 0.9], [0.3, 0.6, 0.0]])           # R(s'); padding in the last slot of #2
+    terminal = torch.tensor([[False, False, True], [False, True, False]])
+    mask = torch.tensor([[True, True, True], [True, True, False]])
+    next_action[1, 1] = 0.0
+    generator = torch.Generator().manual_seed(11)
+    replay = torch.Generator().set_state(generator.get_state())
+    loss = flow_matching_loss(flow, retrieval, obs, action, next_obs, next_action, torch.log(reward * lam),
+                              terminal, mask, K, eps, generator)
+
+    uniform = torch.rand((2, batch, length, K, 1), generator=replay) * 2.0 - 1.0
+    total = 0.0
+    with torch.no_grad():
+        total = _loop_loss(flow, retrieval, obs, action, next_obs, next_action, reward, terminal, mask, uniform, eps, lam)
+    assert loss.item() == pytest.approx(total / batch, rel=1e-5)
+
+
+def _loop_loss(flow, retrieval, obs, action, next_obs, next_action, reward, terminal, mask, uniform, eps, lam):
+    batch, length, _ = obs.shape
+    K = uniform.shape[3]
+
+    def edge_flow(state: torch.Tensor, act: torch.Tensor) -> float:
+        return math.exp(float(flow(state.reshape(1, 2), act.reshape(1, 1))))
+
+    total = 0.0
+    for b in range(batch):
+        episode = 0.0
+        for t in range(length):
+            if not mask[b, t]:
+                continue
+            inflow = eps + edge_flow(obs[b, t], action[b, t])
+            for k in range(K):
+                u = uniform[0, b, t, k]
+                parent = retrieval(next_obs[b, t].reshape(1, 2), u.reshape(1, 1))
+                inflow += edge_flow(parent, u)
+            outflow = eps + lam * float(reward[b, t])
+            if not terminal[b, t]:
+                outflow += edge_flow(next_obs[b, t], next_action[b, t])
+                for k in range(K):
+                    outflow += edge_flow(next_obs[b, t], uniform[1, b, t, k])
+            episode += (math.log(inflow) - math.log(outflow)) ** 2
+        total += episode
+    return total
+
+
+def test_flow_matching_loss_finite_for_huge_log_flows_and_gradients_reach_f_only():
+    flow, retrieval = _tiny_networks()
+    with torch.no_grad():
+        flow.body[-1].bias.fill_(5_000.0)   # log-flows ~ 5000: exp overflows float32 by far
+    obs = torch.zeros(1, 2, 2)
+    action = torch.zeros(1, 2, 1)
+    log_reward = torch.tensor([[-math.inf, math.log(2.0)]])
+    loss = flow_matching_loss(flow, retrieval, obs, action, obs + 1.0, action, log_reward,
+                              torch.tensor([[False, True]]), torch.ones(1, 2, dtype=torch.bool), 4, 1.0,
+                              torch.Generator().manual_seed(0))
+    loss.backward()
+    assert torch.isfinite(loss) and loss.item() > 1e6   # the terminal state's outflow is log(1 + 2), its inflow ~5000
+    assert all(torch.isfinite(p.grad).all() for p in flow.parameters())
+    assert all(p.grad is None for p in retrieval.parameters())
+
+
+def test_retrieval_loss_by_hand():
+    retrieval = RetrievalNetwork(2, 1, hidden=3, layers=1)
+    with torch.no_grad():
+        for parameter in retrieval.parameters():
+            parameter.zero_()
+        retrieval.body[-1].bias.copy_(torch.tensor([1.0, -2.0]))   # G(s', a) = s' + (1, -2)
+    next_obs = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    obs = torch.tensor([[1.0, -1.0], [2.0, -1.0]])
+    # predictions (1, -2) and (2, -1): errors (0, 1) and (0, 0) -> mean of squares 1/4
+    assert retrieval_loss(retrieval, obs, torch.zeros(2, 1), next_obs).item() == pytest.approx(0.25)

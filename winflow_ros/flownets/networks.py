@@ -1,0 +1,54 @@
+"""The two networks of WINFlowNets: the flow network F(s, a) and the retrieval network G(s', a).
+
+Both are ReLU MLPs over the pair (state, action). Their first layer is split into a state part and
+an action part (W [s; a] = W_s s + W_a a), so a state shared by many actions (the M candidates of
+action selection, the K actions of an outflow) goes through the state part once and broadcasts:
+the arithmetic is that of one Linear over the concatenation, without building the repeated input.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class _PairMLP(nn.Module):
+    """ReLU MLP of (state, action) with broadcasting leading dimensions: state (..., 1 or n, S), action (..., n, A)."""
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: int, layers: int, out_dim: int) -> None:
+        super().__init__()
+        self.state_in = nn.Linear(state_dim, hidden)
+        self.action_in = nn.Linear(action_dim, hidden, bias=False)
+        body: list[nn.Module] = []
+        for _ in range(layers - 1):
+            body += [nn.ReLU(), nn.Linear(hidden, hidden)]
+        body += [nn.ReLU(), nn.Linear(hidden, out_dim)]
+        self.body = nn.Sequential(*body)
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.body(self.state_in(state) + self.action_in(action))
+
+
+class FlowNetwork(_PairMLP):
+    """F: (state, action) -> log edge flow log F(s, a), unbounded (the loss works in log space)."""
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: int, layers: int) -> None:
+        super().__init__(state_dim, action_dim, hidden, layers, out_dim=1)
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Log-flows with the broadcast leading shape of state and action (no trailing 1)."""
+        return super().forward(state, action).squeeze(-1)
+
+
+class RetrievalNetwork(_PairMLP):
+    """G: (next state s', action a) -> the parent state s with T(s, a) = s'.
+
+    It predicts the change s - s' and adds s' back: a parent is close to its child at a 0.02 s
+    control step, so the network only has to learn the (small) inverse dynamics, and parts of the
+    state that an action does not move (the target position) come out exact from the start.
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: int, layers: int) -> None:
+        super().__init__(state_dim, action_dim, hidden, layers, out_dim=state_dim)
+
+    def forward(self, next_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return next_state + super().forward(next_state, action)
