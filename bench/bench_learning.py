@@ -3,10 +3,11 @@
 Run from the repository root:
   .venv/bin/python bench/bench_learning.py throughput [--dual-steps 3000] [--sac-steps 3000]
   .venv/bin/python bench/bench_learning.py latency [--calls 5000]
-  .venv/bin/python bench/bench_learning.py memory
-  .venv/bin/python bench/bench_learning.py compare --steps 20000 --seeds 0 1 2 \
-      --config default: --config original_like:flow_actions=99,flow_batch_episodes=64
+  .venv/bin/python bench/bench_learning.py memory [--save-to /tmp/mem.ckpt]
+  .venv/bin/python bench/bench_learning.py compare --steps 20000 --eval-every 2000 --seeds 0 1 2 \
+      --config default: --config bigger_batch_K:flow_batch_episodes=16,flow_actions=99
   .venv/bin/python bench/bench_learning.py all        (throughput, latency, memory)
+docs/learning.md has the commands and figures of the measurements it reports.
 
 throughput: env steps per second including every update, of the default config on ReacherFaultEnv,
 in warm-up and in dual training, beside SB3 SAC (default hyperparameters) measured in the same

@@ -45,20 +45,13 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from winflow_ros import task
-from winflow_ros.flownets import CheckpointError, FlowActor, WINFlowNetsAgent, WINFlowNetsConfig
+from winflow_ros.flownets import RUNTIME_FIELDS, CheckpointError, FlowActor, WINFlowNetsAgent, WINFlowNetsConfig
 
 NODE_NAME = "winflow_policy"
 MODES = ("lockstep", "realtime")
 ACTION_SIZE = 2
 CHECKPOINT_FILE = "winflow_policy.ckpt"
 CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(WINFlowNetsConfig))
-# Fields the agent reads from agent.config at every use, so a new value takes effect at the next
-# update or action. The others shape networks, optimisers, buffers, seeds or phases when the agent
-# is built, so they are read-only once the node runs.
-RUNTIME_FIELDS = frozenset({
-    "flow_reward", "reward_temperature", "sparse_reward_min", "flow_reward_scale", "flow_eps", "flow_actions",
-    "flow_batch_episodes", "flow_updates_per_episode", "retrieval_batch_size", "retrieval_updates_per_episode",
-})
 PHASE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STATE_PARTS = ("joint_states", "target", "fingertip")
 WATCHDOG_PERIOD = 0.25  # s (wall)
