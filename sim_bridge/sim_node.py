@@ -12,13 +12,10 @@ import math
 import time
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -28,16 +25,13 @@ from std_srvs.srv import SetBool, Trigger
 
 from sim_bridge.faults import JOINT_LIMITS, JOINT_NAMES, validate_actuator_scale, validate_joint_range
 from sim_bridge.physics import ArmState, ReacherPhysics, validate_action
+from winflow_ros.node_main import InvalidParameterError, spin_node
 
 NODE_NAME = "reacher_sim"
 MODES = ("lockstep", "realtime")
 WORLD_FRAME = "world"
 DIAGNOSTICS_PERIOD = 1.0  # s (wall)
 DROP_WARNING_PERIOD = 2.0  # s (wall) between two warnings about dropped commands
-
-
-class InvalidParameterError(ValueError):
-    """A start-up parameter value the node refuses (the same reason a runtime set would get)."""
 
 
 def _range_parameter(name: str) -> str:
@@ -336,20 +330,7 @@ class ReacherSimNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ReacherSimNode()
-        rclpy.spin(node)
-    except InvalidParameterError as error:
-        get_logger(NODE_NAME).fatal(f"refusing to start: {error}")
-        raise SystemExit(2) from None
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(NODE_NAME, ReacherSimNode, args=args)
 
 
 if __name__ == "__main__":

@@ -13,12 +13,9 @@ import threading
 import time
 from collections.abc import Sequence
 
-import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rcl_interfaces.srv import SetParametersAtomically
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -29,6 +26,7 @@ from std_msgs.msg import String
 from sim_bridge.faults import FAULT_NAMES, JOINT_LIMITS, N_ACTUATORS, FaultError, FaultSpec
 from sim_bridge.physics import ReacherPhysics
 from winflow_ros.fault_schedule import ENTRY_FORMAT, FaultSchedule, ScheduledSwitch, parse_schedule
+from winflow_ros.node_main import spin_node
 
 NODE_NAME = "fault_injector"
 FAULT_PARAMETERS = {  # parameter name -> FaultSpec field
@@ -247,22 +245,8 @@ class FaultInjectorNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = FaultInjectorNode()
-        executor = MultiThreadedExecutor(num_threads=2)
-        executor.add_node(node)
-        executor.spin()
-    except FaultError as error:
-        get_logger(NODE_NAME).fatal(f"refusing to start: {error}")
-        raise SystemExit(2) from None
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    # Two threads: the sim's set_parameters answer arrives while a parameter callback may run.
+    spin_node(NODE_NAME, FaultInjectorNode, threads=2, startup_errors=(FaultError,), args=args)
 
 
 if __name__ == "__main__":

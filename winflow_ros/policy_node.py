@@ -28,14 +28,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -46,6 +43,7 @@ from std_srvs.srv import Trigger
 
 from winflow_ros import task
 from winflow_ros.flownets import RUNTIME_FIELDS, CheckpointError, FlowActor, WINFlowNetsAgent, WINFlowNetsConfig
+from winflow_ros.node_main import InvalidParameterError, spin_node
 
 NODE_NAME = "winflow_policy"
 MODES = ("lockstep", "realtime")
@@ -63,10 +61,6 @@ MAX_PENDING_STAMPS = 16  # incomplete states kept while their other parts are on
 # or the sim was paused): send it again. The sim re-publishes only after republish_period (0.5 s)
 # without publishing, so a command merely on its way is never doubled.
 RESEND_AFTER = 0.25  # s (wall)
-
-
-class InvalidParameterError(ValueError):
-    """A start-up parameter value the node refuses (the same reason a runtime set would get)."""
 
 
 def stamp_ns(msg: JointState | PointStamped) -> int:
@@ -677,25 +671,7 @@ def _point(msg: PointStamped) -> np.ndarray:
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    executor = MultiThreadedExecutor(num_threads=3)
-    try:
-        node = PolicyNode()
-        executor.add_node(node)
-        executor.spin()
-    except InvalidParameterError as error:
-        get_logger(NODE_NAME).fatal(f"refusing to start: {error}")
-        raise SystemExit(2) from None
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.stop_training()
-        executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(NODE_NAME, PolicyNode, threads=3, before_destroy=PolicyNode.stop_training, args=args)
 
 
 if __name__ == "__main__":
