@@ -19,39 +19,20 @@ import io
 import json
 import os
 import shutil
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from winflow_ros.atomic_file import atomic_write_bytes, fsync_dir
 from winflow_ros.benchmark import metrics
 
 RUN_SCHEMA = "winflow_ros.benchmark.run/1"
 EVAL_COLUMNS = (
     "step", "phase", "phase_step", "eval_mean", "eval_std", "ci_width", "episodes", "buffer_size", "wall_time_s",
 )
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
 _INT_COLUMNS = {"step", "phase_step", "episodes"}
 _FLOAT_COLUMNS = {"eval_mean", "eval_std", "ci_width", "wall_time_s"}
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write data to path so that a reader sees the old file or the whole new one, never a part."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(handle, 0o666 & ~_UMASK)  # mkstemp makes 0600; results are ordinary files
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -64,14 +45,6 @@ def commit_file(tmp_path: Path, path: Path) -> None:
         os.fsync(stream.fileno())
     os.replace(tmp_path, path)
     fsync_dir(path.parent)
-
-
-def fsync_dir(directory: Path) -> None:
-    descriptor = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)
 
 
 def records_to_csv(records: Iterable[dict[str, Any]]) -> str:

@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
 import struct
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from winflow_ros.atomic_file import atomic_write_bytes
 
 MAGIC = b"WINFLOWNETS-CKPT"
 FORMAT_VERSION = 1
@@ -63,23 +63,7 @@ def write_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
     torch.save(_encode(state), buffer)
     payload = buffer.getbuffer()  # a view: no second copy of a buffer-sized payload
     header = _HEADER.pack(MAGIC, FORMAT_VERSION, len(payload), hashlib.sha256(payload).digest())
-    descriptor, temp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        os.fchmod(descriptor, 0o644)  # mkstemp's 0600 would make the checkpoint unreadable to other users
-        with os.fdopen(descriptor, "wb") as stream:
-            stream.write(header)
-            stream.write(payload)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temp_name, target)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
-    directory = os.open(target.parent, os.O_RDONLY)
-    try:
-        os.fsync(directory)
-    finally:
-        os.close(directory)
+    atomic_write_bytes(target, header, payload)
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
