@@ -18,6 +18,7 @@ import numpy as np
 from gymnasium.utils import seeding
 
 from sim_bridge.faults import JOINT_LIMITS, JOINT_NAMES, FaultSpec, validate_actuator_scale, validate_joint_range
+from winflow_ros.validation import finite_vector
 
 MODEL_PATH = Path(gymnasium.envs.mujoco.__file__).resolve().parent / "assets" / "reacher.xml"
 FRAME_SKIP = 2
@@ -38,15 +39,7 @@ class ArmState:
 
 def validate_action(action: Sequence[float] | np.ndarray, n_actuators: int) -> np.ndarray:
     """The action as a float64 vector, or ValueError saying why it cannot be applied (wrong length, NaN/inf)."""
-    try:
-        ctrl = np.asarray(action, dtype=np.float64)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"action must be {n_actuators} numbers: {error}") from None
-    if ctrl.shape != (n_actuators,):
-        raise ValueError(f"action must have {n_actuators} values, got shape {ctrl.shape}")
-    if not np.isfinite(ctrl).all():
-        raise ValueError(f"action must be finite, got {ctrl.tolist()}")
-    return ctrl
+    return finite_vector("action", action, n_actuators)
 
 
 class ReacherPhysics:

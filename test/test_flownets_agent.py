@@ -166,7 +166,7 @@ def test_bad_inputs_are_refused_and_change_nothing():
         with pytest.raises(ValueError):
             agent.observe(*args)
     assert agent.buffer_size == 0 and agent.env_steps == 0
-    with pytest.raises(ValueError, match="obs must have shape"):
+    with pytest.raises(ValueError, match="obs must have 10 values"):
         agent.act(np.zeros(3))
     with pytest.raises(ValueError, match="finite"):
         agent.act(np.full(10, np.nan))

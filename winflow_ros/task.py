@@ -10,22 +10,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from winflow_ros.validation import finite_vector
+
 EPISODE_STEPS = 50
 ARM_JOINTS = ("joint0", "joint1")
 OBSERVATION_SIZE = 10
-
-
-def _vector(label: str, values: Sequence[float] | np.ndarray, size: int) -> np.ndarray:
-    """Values as a finite float64 vector of the given size, or ValueError naming what is wrong."""
-    try:
-        vector = np.asarray(values, dtype=np.float64)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{label} must be {size} numbers: {error}") from None
-    if vector.shape != (size,):
-        raise ValueError(f"{label} must have {size} values, got shape {vector.shape}")
-    if not np.isfinite(vector).all():
-        raise ValueError(f"{label} must be finite, got {vector.tolist()}")
-    return vector
 
 
 def observation(
@@ -35,22 +24,22 @@ def observation(
 
     qpos, qvel: the two arm joints (rad, rad/s); target, fingertip: world positions (x, y, z).
     """
-    qpos = _vector("qpos", qpos, 2)
-    qvel = _vector("qvel", qvel, 2)
-    target = _vector("target", target, 3)
-    fingertip = _vector("fingertip", fingertip, 3)
+    qpos = finite_vector("qpos", qpos, 2)
+    qvel = finite_vector("qvel", qvel, 2)
+    target = finite_vector("target", target, 3)
+    fingertip = finite_vector("fingertip", fingertip, 3)
     return np.concatenate([np.cos(qpos), np.sin(qpos), target[:2], qvel, (fingertip - target)[:2]])
 
 
 def distance(fingertip: Sequence[float], target: Sequence[float]) -> float:
     """|fingertip - target| in 3D, as gymnasium computes it (both bodies lie at z = 0.01)."""
-    return float(np.linalg.norm(_vector("fingertip", fingertip, 3) - _vector("target", target, 3)))
+    return float(np.linalg.norm(finite_vector("fingertip", fingertip, 3) - finite_vector("target", target, 3)))
 
 
 def reward(fingertip: Sequence[float], target: Sequence[float], action: Sequence[float]) -> tuple[float, float]:
     """Reacher-v5 reward of one step, from the state after the step: (-|fingertip - target| - |a|^2, distance)."""
     tip_distance = distance(fingertip, target)
-    checked_action = _vector("action", action, 2)
+    checked_action = finite_vector("action", action, 2)
     # Squared in the action's own float precision (float32 from a Box space), as gymnasium does.
     control = np.asarray(action)
     if not np.issubdtype(control.dtype, np.floating):
@@ -64,7 +53,7 @@ def _point(label: str, point_stamped: object) -> np.ndarray:
         values = (point.x, point.y, point.z)
     except AttributeError as error:
         raise ValueError(f"{label} must be PointStamped-like (.point.x/.y/.z): {error}") from None
-    return _vector(label, values, 3)
+    return finite_vector(label, values, 3)
 
 
 def observation_from_messages(joint_state: object, target_point: object, fingertip_point: object) -> np.ndarray:

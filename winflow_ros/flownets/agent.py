@@ -32,6 +32,7 @@ from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.config import RUNTIME_FIELDS, WINFlowNetsConfig
 from winflow_ros.flownets.losses import flow_matching_loss, flow_reward, retrieval_loss
 from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork
+from winflow_ros.validation import finite_vector
 
 PHASES = ("pretrain", "warmup", "dual")
 _ACTOR_STREAM = 1_000
@@ -39,19 +40,6 @@ _ACTOR_STREAM = 1_000
 
 def _torch_seed(sequence: np.random.SeedSequence) -> int:
     return int(sequence.generate_state(1, np.uint64)[0] >> np.uint64(1))
-
-
-def _vector(label: str, values: Any, size: int) -> np.ndarray:
-    """A finite float32 vector of the given size, or ValueError saying what is wrong."""
-    try:
-        vector = np.asarray(values, dtype=np.float32)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{label} must be {size} numbers: {error}") from None
-    if vector.shape != (size,):
-        raise ValueError(f"{label} must have shape ({size},), got {vector.shape}")
-    if not np.all(np.isfinite(vector)):
-        raise ValueError(f"{label} must be finite, got {vector.tolist()}")
-    return vector
 
 
 def _scalar(label: str, value: Any) -> float:
@@ -114,7 +102,7 @@ class FlowActor:
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
         """As WINFlowNetsAgent.act, with the network of the last sync_from."""
         flow, uniform = self._flow, self._uniform
-        state = _vector("obs", obs, flow.state_in.in_features)
+        state = finite_vector("obs", obs, flow.state_in.in_features, np.float32)
         return select_action(flow, state, self._action_dim, self._candidates, uniform, deterministic, self._generator)
 
 
@@ -234,7 +222,7 @@ class WINFlowNetsAgent:
     # ----------------------------------------------------------------- acting
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
         """float32 action in [-1, 1]^A: uniform in warm-up/pretrain unless deterministic, else from F."""
-        state = _vector("obs", obs, self.state_dim)
+        state = finite_vector("obs", obs, self.state_dim, np.float32)
         generator = self._eval_rng if deterministic else self._act_rng
         return select_action(
             self.flow, state, self.action_dim, self.config.candidate_actions, self.acts_uniformly, deterministic, generator
@@ -261,11 +249,11 @@ class WINFlowNetsAgent:
         """
         if not self._training:
             return
-        checked_obs = _vector("obs", obs, self.state_dim)
-        checked_action = _vector("action", action, self.action_dim)
+        checked_obs = finite_vector("obs", obs, self.state_dim, np.float32)
+        checked_action = finite_vector("action", action, self.action_dim, np.float32)
         if np.any(np.abs(checked_action) > 1.0 + 1e-6):
             raise ValueError(f"action must lie in [-1, 1], got {checked_action.tolist()}")
-        checked_next = _vector("next_obs", next_obs, self.state_dim)
+        checked_next = finite_vector("next_obs", next_obs, self.state_dim, np.float32)
         checked_reward = _scalar("reward", reward)
         checked_distance = _scalar("distance", distance)
         if checked_distance < 0:
