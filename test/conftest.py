@@ -1,16 +1,22 @@
-"""Test-session setup: DDS on loopback, a ROS domain of this session's own, one torch thread.
+"""Test-session setup: DDS on loopback, a ROS domain per test module, one torch thread.
 
 Runs before any test module imports rclpy, so every node in this process and every child
-process (which inherits os.environ) discovers only peers of this test session.
+process (which inherits os.environ) discovers only peers of its own test module. A node process
+still running on a module's domain when the module ends is killed and fails the module: one
+leaked sim would otherwise answer every later test.
 """
+import itertools
 import os
+import signal
+
+import pytest
+
+from ros_helpers import node_processes_on_domain
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-if "WINFLOW_TEST_DOMAIN_ID" in os.environ:
-    os.environ["ROS_DOMAIN_ID"] = os.environ["WINFLOW_TEST_DOMAIN_ID"]
-else:
-    # 1..200 from the pid: parallel test sessions on one machine do not share a graph.
-    os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 200)
+# 1..200, apart for parallel test sessions on one machine (from the pid) and for each module.
+_domains = itertools.count(os.getpid() % 200)
+os.environ["ROS_DOMAIN_ID"] = str(1 + next(_domains) % 200)
 
 try:
     import torch
@@ -18,3 +24,18 @@ try:
     torch.set_num_threads(1)
 except ImportError:  # pragma: no cover - torch is a hard requirement, only guards collection
     pass
+
+
+@pytest.fixture(autouse=True, scope="module")
+def ros_domain_of_its_own():
+    """A fresh ROS domain for the module; no node process it started may outlive it."""
+    domain = str(1 + next(_domains) % 200)
+    os.environ["ROS_DOMAIN_ID"] = domain
+    yield domain
+    leaked = node_processes_on_domain(domain)
+    for pid, _ in leaked:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert not leaked, f"node processes outlived their test module on ROS domain {domain}: {leaked}"

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
-from winflow_ros.processes import stop_process_group
+from winflow_ros.processes import start_process_group, stop_process_group
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,8 +31,7 @@ def node_process(module: str, args: Sequence[str] = (), *, log_path: Path | None
                  env: dict[str, str] | None = None) -> Iterator[subprocess.Popen]:
     """Run `python -m module args...` in its own process group; stop it (SIGINT, then SIGKILL) on exit."""
     log = open(log_path, "wb") if log_path else subprocess.DEVNULL
-    proc = subprocess.Popen([sys.executable, "-m", module, *args], env=env or ros_env(),
-                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    proc = start_process_group([sys.executable, "-m", module, *args], env or ros_env(), log)
     try:
         yield proc
     finally:
@@ -58,6 +57,26 @@ def wait_until(predicate: Callable[[], bool], timeout: float, spin: Callable[[],
         else:
             time.sleep(0.02)
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+NODE_LAUNCHES = (b"\0-m\0winflow_ros.", b"\0-m\0sim_bridge.")  # how the tests and the main job start nodes
+
+
+def node_processes_on_domain(domain: str) -> list[tuple[int, str]]:
+    """(pid, command line) of `python -m` node processes of this project whose ROS_DOMAIN_ID is `domain`."""
+    found = []
+    marker = f"ROS_DOMAIN_ID={domain}".encode()
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmdline = (proc / "cmdline").read_bytes()
+            environ = (proc / "environ").read_bytes().split(b"\0")
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+        if marker in environ and any(launch in cmdline for launch in NODE_LAUNCHES):
+            found.append((int(proc.name), cmdline.replace(b"\0", b" ").decode(errors="replace").strip()))
+    return found
 
 
 # ---- rclpy side of the tests (imported lazily: the helpers above need no ROS) ----------------

@@ -15,7 +15,6 @@ from collections.abc import Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rcl_interfaces.srv import SetParametersAtomically
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -92,8 +91,7 @@ class FaultInjectorNode(Node):
         self._schedule = FaultSchedule(_schedule_switches(self.get_parameter("schedule").value))
 
         self._events_pub = self.create_publisher(String, "fault_events", FAULT_EVENTS_QOS)
-        self._client = self.create_client(SetParametersAtomically, f"{sim_node}/set_parameters_atomically",
-                                          callback_group=MutuallyExclusiveCallbackGroup())
+        self._client = self.create_client(SetParametersAtomically, f"{sim_node}/set_parameters_atomically")
         self.create_subscription(Clock, "/clock", self._on_clock,
                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.create_timer(SYNC_PERIOD, self._sync)
@@ -246,7 +244,7 @@ class FaultInjectorNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     # Two threads: the sim's set_parameters answer arrives while a parameter callback may run.
-    spin_node(NODE_NAME, FaultInjectorNode, threads=2, startup_errors=(FaultError,), args=args)
+    spin_node(NODE_NAME, FaultInjectorNode, startup_errors=(FaultError,), args=args)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ from std_srvs.srv import SetBool, Trigger
 from sim_bridge.faults import FAULT_NAMES
 from winflow_ros.analysis import BagError, analyze
 from winflow_ros.flownets.config import VARIANTS
-from winflow_ros.processes import stop_process_group
+from winflow_ros.processes import start_process_group, stop_process_group
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "winflow_ros"
@@ -80,8 +80,7 @@ class Child:
 
     def start(self, env: dict[str, str]) -> None:
         self._log = open(self.log_path, "wb")
-        self.process = subprocess.Popen(self.command, env=env, stdout=self._log, stderr=subprocess.STDOUT,
-                                        start_new_session=True)
+        self.process = start_process_group(self.command, env, self._log)
 
     def alive(self) -> bool:
         return self.process.poll() is None

@@ -4,7 +4,7 @@ from __future__ import annotations
 from typing import Callable, TypeVar
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
 
@@ -15,18 +15,20 @@ class InvalidParameterError(ValueError):
     """A start-up parameter value the node refuses (the same reason a runtime set would get)."""
 
 
-def spin_node(name: str, make_node: Callable[[], NodeT], *, threads: int = 1,
+def spin_node(name: str, make_node: Callable[[], NodeT], *,
               startup_errors: tuple[type[Exception], ...] = (InvalidParameterError,),
               before_destroy: Callable[[NodeT], None] | None = None, args: list[str] | None = None) -> None:
     """Run one node until Ctrl-C or an external shutdown.
 
     A start-up error of `startup_errors` (a parameter out of range, a bad fault) is logged as the
     reason and exits with code 2, so `ros2 run` and launch files show why the node did not start.
-    `threads` > 1 uses a MultiThreadedExecutor (needed for service calls from callbacks).
+    One SingleThreadedExecutor: no node callback waits on a future (service calls are call_async
+    with a done callback), and rclpy's MultiThreadedExecutor busy-loops with Fast DDS while a
+    callback group is busy (ros2/rclpy#1223).
     """
     rclpy.init(args=args)
     node = None
-    executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
+    executor = SingleThreadedExecutor()
     try:
         node = make_node()
         executor.add_node(node)

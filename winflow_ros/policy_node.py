@@ -5,14 +5,18 @@ A thin wrapper: states in (joint_states, target, fingertip with one stamp), comm
 winflow_ros.flownets. Episodes belong to this node: after task.EPISODE_STEPS steps it calls the
 sim's ~/reset asynchronously and starts the next episode from the state the reset publishes.
 
-Threads (a MultiThreadedExecutor): the control group runs the state subscriptions and the sim
-watchdog; the node's default group runs parameter and checkpoint services and diagnostics; the
-reset client has a group of its own, so no callback ever waits on a future of its own group.
+Threads: one SingleThreadedExecutor runs every callback (states, the watchdog, the reset answer,
+parameters, services, diagnostics); nothing in a callback waits on a future. A MultiThreadedExecutor
+is avoided on purpose: with Fast DDS its wait returns at once while a callback group is busy
+(ros2/rclpy#1223), and that busy loop holds the GIL and slowed lockstep control to 4 steps/s.
 Lockstep mode trains at each episode end inside the control callback (the sim waits for the next
 command anyway). Realtime mode never trains in the control path: finished episodes go to a
 training thread that owns the agent; control acts with actor copies (agent.make_actor()) that take
 the new weights and phase at the next episode start after each update. Every eval_every_episodes-th
 dual-phase episode is an evaluation episode: argmax actions, reported but never given to the agent.
+In realtime mode a checkpoint service call or a learning-parameter set needs the agent, so it
+waits for the update in progress (control pauses that long); periodic checkpoints are written by
+the training thread and never pause control.
 Reference: docs/policy.md.
 """
 from __future__ import annotations
@@ -32,7 +36,6 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -170,13 +173,10 @@ class PolicyNode(Node):
         self._return_pub = self.create_publisher(Float64, "learning/episode_return", 10)
         self._phase_pub = self.create_publisher(String, "learning/phase", PHASE_QOS)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
-        control = MutuallyExclusiveCallbackGroup()
         for part, msg_type in zip(STATE_PARTS, (JointState, PointStamped, PointStamped)):
-            self.create_subscription(msg_type, part, lambda msg, p=part: self._on_part(p, msg), 10,
-                                     callback_group=control)
-        self.create_timer(WATCHDOG_PERIOD, self._watchdog, callback_group=control)
-        self._reset_client = self.create_client(Trigger, f"{self._param('sim_node')}/reset",
-                                                callback_group=MutuallyExclusiveCallbackGroup())
+            self.create_subscription(msg_type, part, lambda msg, p=part: self._on_part(p, msg), 10)
+        self.create_timer(WATCHDOG_PERIOD, self._watchdog)
+        self._reset_client = self.create_client(Trigger, f"{self._param('sim_node')}/reset")
         self.create_service(Trigger, "~/save_checkpoint", self._on_save)
         self.create_service(Trigger, "~/load_checkpoint", self._on_load)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
@@ -671,7 +671,7 @@ def _point(msg: PointStamped) -> np.ndarray:
 
 
 def main(args: list[str] | None = None) -> None:
-    spin_node(NODE_NAME, PolicyNode, threads=3, before_destroy=PolicyNode.stop_training, args=args)
+    spin_node(NODE_NAME, PolicyNode, before_destroy=PolicyNode.stop_training, args=args)
 
 
 if __name__ == "__main__":

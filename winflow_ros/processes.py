@@ -1,17 +1,47 @@
-"""Stopping child node processes the way a terminal's Ctrl-C does (no ROS import)."""
+"""Starting and stopping child node processes the way a terminal does (no ROS import).
+
+Children run in process groups of their own (a Ctrl-C meant for one node reaches only that node)
+and, on Linux, get SIGTERM when the process that started them dies, even by SIGKILL: a killed main
+job or test never leaves a sim or policy running on its ROS domain.
+"""
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import subprocess
-from typing import Callable
+import sys
+from typing import IO, Callable, Sequence
+
+_PR_SET_PDEATHSIG = 1
+# Resolved once in the parent: the function that runs between fork and exec must not import or allocate.
+_prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
+
+
+def _die_with_parent(parent_pid: int) -> Callable[[], None] | None:
+    if _prctl is None:
+        return None
+
+    def set_parent_death_signal() -> None:
+        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() != parent_pid:  # the parent died before the signal was set
+            os._exit(1)
+
+    return set_parent_death_signal
+
+
+def start_process_group(command: Sequence[str], env: dict[str, str],
+                        output: IO[bytes] | int = subprocess.DEVNULL) -> subprocess.Popen:
+    """Start `command` in its own process group, stdout and stderr to `output`, dying with this process."""
+    return subprocess.Popen(list(command), env=env, stdout=output, stderr=subprocess.STDOUT,
+                            start_new_session=True, preexec_fn=_die_with_parent(os.getpid()))
 
 
 def stop_process_group(process: subprocess.Popen, timeout: float,
                        on_kill: Callable[[], None] | None = None) -> int | None:
     """SIGINT the process group (a clean rclpy shutdown), SIGKILL it if it has not exited after `timeout` s.
 
-    The process must have been started with start_new_session=True. Returns its exit code;
+    The process must have been started with start_process_group. Returns its exit code;
     `on_kill` is called before a SIGKILL, so callers can say that the process had to be killed.
     """
     if process.poll() is None:
