@@ -168,7 +168,7 @@ def derived_seed(seed: int, step: int) -> int:
 
 
 class _SB3Policy:
-    """Gives an SB3 model the act() that trainer.evaluate calls, so every method is evaluated by one loop."""
+    """An SB3 model as a trainer.Policy, so every method is evaluated by one loop."""
 
     def __init__(self, model: BaseAlgorithm) -> None:
         self._model = model
@@ -390,7 +390,7 @@ class _Learner(Protocol):
     def buffer_size(self) -> int | None: ...
 
     @property
-    def policy(self) -> Any: ...  # has act(obs, deterministic), for trainer.evaluate
+    def policy(self) -> trainer.Policy: ...
 
     def set_fault(self, fault: str) -> None: ...
 

@@ -6,11 +6,18 @@ The env is any Gymnasium env with a [-1, 1] action box whose step info carries "
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import gymnasium
 import numpy as np
 
 from winflow_ros.flownets.agent import WINFlowNetsAgent
+
+
+class Policy(Protocol):
+    """What evaluate() needs of a method: an action for one observation (WINFlowNetsAgent, FlowActor, SB3 adapters)."""
+
+    def act(self, obs: np.ndarray, deterministic: bool = ...) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -51,12 +58,12 @@ def run_episode(
 
 
 def evaluate(
-    env: gymnasium.Env, agent: WINFlowNetsAgent, episodes: int = 10, seed: int | None = None
+    env: gymnasium.Env, policy: Policy, episodes: int = 10, seed: int | None = None
 ) -> tuple[float, float]:
-    """(mean, std) of the dense return over episodes with deterministic (argmax) actions.
+    """(mean, std) of the dense return over episodes with deterministic actions (argmax of F for WINFlowNets).
 
-    Episode i resets with seed + i when seed is given. The agent's training state and its training
-    random stream are untouched (deterministic actions draw from a generator of their own).
+    Episode i resets with seed + i when seed is given. A WINFlowNets agent's training state and its
+    training random stream are untouched (deterministic actions draw from a generator of their own).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
@@ -65,7 +72,7 @@ def evaluate(
         obs, _ = env.reset(seed=None if seed is None else seed + index)
         episode_return, done = 0.0, False
         while not done:
-            obs, reward, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
+            obs, reward, terminated, truncated, _ = env.step(policy.act(obs, deterministic=True))
             episode_return += float(reward)
             done = bool(terminated or truncated)
         returns.append(episode_return)
