@@ -9,7 +9,6 @@ so a late recorder still gets the current fault). See docs/nodes.md.
 from __future__ import annotations
 
 import json
-import threading
 import time
 from collections.abc import Sequence
 
@@ -79,7 +78,6 @@ class FaultInjectorNode(Node):
         super().__init__(NODE_NAME)
         self._declare_parameters()
         sim_node = self.get_parameter("sim_node").value
-        self._lock = threading.Lock()  # the parameter service and the sim's answers run on different threads
         self._desired = self._fault_spec({})
         self._applied: FaultSpec | None = None  # what the sim last confirmed
         self._refused: FaultSpec | None = None  # what the sim last refused (not retried until set again)
@@ -154,12 +152,11 @@ class FaultInjectorNode(Node):
             # Due switches fire on the next /clock (the sim re-publishes it even when idle).
             self._schedule = FaultSchedule(_schedule_switches(self.get_parameter("schedule").value))
         if names & FAULT_PARAMETERS.keys():
-            with self._lock:
-                self._desired = self._fault_spec({})
-                self._desired_source = self._switch_source
-                self._refused = None  # setting it again is asking again
-                if "fault" in names:
-                    self._applied = None  # setting `fault`, even to its value, re-applies it (e.g. after a sim restart)
+            self._desired = self._fault_spec({})
+            self._desired_source = self._switch_source
+            self._refused = None  # setting it again is asking again
+            if "fault" in names:
+                self._applied = None  # setting `fault`, even to its value, re-applies it (e.g. after a sim restart)
             self._sync()
 
     # ---- schedule ---------------------------------------------------------------------------
@@ -183,48 +180,46 @@ class FaultInjectorNode(Node):
 
     def _sync(self) -> None:
         """Send the wanted fault to the sim unless it has it, refused it, or a request is on its way."""
-        with self._lock:
-            if self._in_flight is not None:
-                spec, _, sent, future = self._in_flight
-                if time.monotonic() - sent < APPLY_TIMEOUT:
-                    return
-                self._client.remove_pending_request(future)
-                self._in_flight = None
-                self.get_logger().error(f"{self._client.srv_name} did not answer within {APPLY_TIMEOUT} s; "
-                                        f"fault {spec.name!r} not applied, retrying")
-            if any(_same_switch(self._desired, spec) for spec in (self._applied, self._refused)):
+        if self._in_flight is not None:
+            spec, _, sent, future = self._in_flight
+            if time.monotonic() - sent < APPLY_TIMEOUT:
                 return
-            if not self._client.service_is_ready():
-                now = time.monotonic()
-                self._absent_since = self._absent_since or now
-                if now - self._absent_since >= ABSENT_GRACE:
-                    self.get_logger().error(
-                        f"sim parameter service {self._client.srv_name} is not available: fault "
-                        f"{self._desired.name!r} not applied, nothing published; it is applied when the sim appears",
-                        throttle_duration_sec=10.0)
-                return
-            self._absent_since = None
-            request = SetParametersAtomically.Request(parameters=[
-                Parameter(name, Parameter.Type.DOUBLE_ARRAY, value).to_parameter_msg()
-                for name, value in sim_parameter_values(self._desired).items()
-            ])
-            future = self._client.call_async(request)
-            self._in_flight = (self._desired, self._desired_source, time.monotonic(), future)
+            self._client.remove_pending_request(future)
+            self._in_flight = None
+            self.get_logger().error(f"{self._client.srv_name} did not answer within {APPLY_TIMEOUT} s; "
+                                    f"fault {spec.name!r} not applied, retrying")
+        if any(_same_switch(self._desired, spec) for spec in (self._applied, self._refused)):
+            return
+        if not self._client.service_is_ready():
+            now = time.monotonic()
+            self._absent_since = self._absent_since or now
+            if now - self._absent_since >= ABSENT_GRACE:
+                self.get_logger().error(
+                    f"sim parameter service {self._client.srv_name} is not available: fault "
+                    f"{self._desired.name!r} not applied, nothing published; it is applied when the sim appears",
+                    throttle_duration_sec=10.0)
+            return
+        self._absent_since = None
+        request = SetParametersAtomically.Request(parameters=[
+            Parameter(name, Parameter.Type.DOUBLE_ARRAY, value).to_parameter_msg()
+            for name, value in sim_parameter_values(self._desired).items()
+        ])
+        future = self._client.call_async(request)
+        self._in_flight = (self._desired, self._desired_source, time.monotonic(), future)
         future.add_done_callback(self._on_sim_answer)
 
     def _on_sim_answer(self, future: Future) -> None:
-        with self._lock:
-            if self._in_flight is None or self._in_flight[3] is not future:
-                return  # abandoned after a timeout
-            spec, source, _, _ = self._in_flight
-            self._in_flight = None
-            result = future.result().result
-            if result.successful:
-                self._applied = spec
-                self._publish_event(spec, source)
-            else:
-                self._refused = spec
-                self.get_logger().error(f"sim refused fault {spec.name!r}: {result.reason}; nothing published")
+        if self._in_flight is None or self._in_flight[3] is not future:
+            return  # abandoned after a timeout
+        spec, source, _, _ = self._in_flight
+        self._in_flight = None
+        result = future.result().result
+        if result.successful:
+            self._applied = spec
+            self._publish_event(spec, source)
+        else:
+            self._refused = spec
+            self.get_logger().error(f"sim refused fault {spec.name!r}: {result.reason}; nothing published")
         self._sync()  # the wanted fault may have changed while this one was on its way
 
     def _publish_event(self, spec: FaultSpec, source: str) -> None:
@@ -243,7 +238,6 @@ class FaultInjectorNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    # Two threads: the sim's set_parameters answer arrives while a parameter callback may run.
     spin_node(NODE_NAME, FaultInjectorNode, startup_errors=(FaultError,), args=args)
 
 

@@ -122,9 +122,8 @@ class PolicyNode(Node):
         self._realtime = self._param("mode") == "realtime"
         self._sim_timeout = self._param("sim_timeout")
 
-        # Locks: _state_lock (episode bookkeeping) before _agent_lock (the agent) when both are held;
-        # _actor_lock (realtime actor swap) is innermost.
-        self._state_lock = threading.RLock()
+        # Locks, against the realtime training thread only (every callback runs on the one executor
+        # thread): _agent_lock (the agent) before _actor_lock (realtime actor swap) when both are held.
         self._agent_lock = threading.Lock()
         self._agent = WINFlowNetsAgent(self._config, task.OBSERVATION_SIZE, ACTION_SIZE)
         self._agent.set_training(self._param("training"))
@@ -139,7 +138,7 @@ class PolicyNode(Node):
         if self._realtime:
             self._actor, self._staged_actor = self._agent.make_actor(), self._agent.make_actor()
 
-        # Episode state machine (under _state_lock).
+        # Episode state machine (executor thread only).
         self._parts: dict[int, dict[str, object]] = {}
         self._last_stamp: int | None = None
         self._latest: State | None = None  # the last valid complete state
@@ -276,24 +275,23 @@ class PolicyNode(Node):
         """Collect the three messages of one stamp; a complete new stamp is one control step."""
         now = time.monotonic()
         stamp = stamp_ns(msg)
-        with self._state_lock:
-            self._last_heard = now
-            if self._sim_lost:
-                self._sim_lost = False
-                self.get_logger().info(f"sim is back (buffer kept: {self._agent.buffer_size} transitions)"
-                                       if self._last_stamp is not None else "sim found")
-            if stamp == self._last_stamp:
-                self._on_republished(stamp, now)
-                return
-            parts = self._parts.setdefault(stamp, {})
-            parts[part] = msg
-            if len(parts) < len(STATE_PARTS):
-                while len(self._parts) > MAX_PENDING_STAMPS:
-                    del self._parts[min(self._parts)]
-                return
-            self._parts = {s: p for s, p in self._parts.items() if s > stamp}
-            self._last_stamp = stamp
-            self._on_state(stamp, parts, now)
+        self._last_heard = now
+        if self._sim_lost:
+            self._sim_lost = False
+            self.get_logger().info(f"sim is back (buffer kept: {self._agent.buffer_size} transitions)"
+                                   if self._last_stamp is not None else "sim found")
+        if stamp == self._last_stamp:
+            self._on_republished(stamp, now)
+            return
+        parts = self._parts.setdefault(stamp, {})
+        parts[part] = msg
+        if len(parts) < len(STATE_PARTS):
+            while len(self._parts) > MAX_PENDING_STAMPS:
+                del self._parts[min(self._parts)]
+            return
+        self._parts = {s: p for s, p in self._parts.items() if s > stamp}
+        self._last_stamp = stamp
+        self._on_state(stamp, parts, now)
 
     def _on_republished(self, stamp: int, now: float) -> None:
         """The sim's heartbeat re-published a state already handled: re-send its command if it got lost."""
@@ -414,53 +412,51 @@ class PolicyNode(Node):
         self._reset_future.add_done_callback(self._on_reset_done)
 
     def _on_reset_done(self, future: Future) -> None:
-        with self._state_lock:
-            if future is not self._reset_future:
-                return  # abandoned (timed out or the sim went away)
-            self._reset_future = None
-            response = future.result()
-            if response is None or not response.success:
-                self.get_logger().warning(f"reset refused: {getattr(response, 'message', 'no answer')}")
-                return
-            try:
-                stamp = json.loads(response.message)["stamp"]
-                self._reset_stamp = int(stamp["sec"]) * 1_000_000_000 + int(stamp["nanosec"])
-            except (ValueError, KeyError, TypeError) as error:
-                self.get_logger().error(f"reset answer without a state stamp ({error!r}): {response.message!r}")
-                return
-            if self._episode is None:
-                # The reset's state may have arrived before its answer.
-                self._maybe_start_episode(self._latest)
+        if future is not self._reset_future:
+            return  # abandoned (timed out or the sim went away)
+        self._reset_future = None
+        response = future.result()
+        if response is None or not response.success:
+            self.get_logger().warning(f"reset refused: {getattr(response, 'message', 'no answer')}")
+            return
+        try:
+            stamp = json.loads(response.message)["stamp"]
+            self._reset_stamp = int(stamp["sec"]) * 1_000_000_000 + int(stamp["nanosec"])
+        except (ValueError, KeyError, TypeError) as error:
+            self.get_logger().error(f"reset answer without a state stamp ({error!r}): {response.message!r}")
+            return
+        if self._episode is None:
+            # The reset's state may have arrived before its answer.
+            self._maybe_start_episode(self._latest)
 
     def _watchdog(self) -> None:
         """Notice a silent sim (discard the partial episode, wait) and retry resets that got no answer."""
         now = time.monotonic()
-        with self._state_lock:
-            silent = now - (self._last_heard if self._last_heard is not None else self._waiting_since)
-            if silent > self._sim_timeout:
-                if not self._sim_lost:
-                    self._sim_lost = True
-                    self.get_logger().warning(
-                        f"no state from the sim for {silent:.1f} s; waiting for it "
-                        f"(buffer kept: {self._agent.buffer_size} transitions)")
-                    self._discard_episode("the sim went silent")
-                    self._abandon_reset()
-                    self._parts.clear()
-                elif now - self._lost_logged_at >= 2 * WARNING_PERIOD:
-                    self.get_logger().warning(f"still waiting for the sim ({silent:.0f} s)")
-                else:
-                    return
-                self._lost_logged_at = now
-                return
-            if self._episode is not None:
-                return
-            if self._reset_future is not None and now - self._reset_requested_at > self._sim_timeout:
-                self.get_logger().warning("reset got no answer in time; asking again")
+        silent = now - (self._last_heard if self._last_heard is not None else self._waiting_since)
+        if silent > self._sim_timeout:
+            if not self._sim_lost:
+                self._sim_lost = True
+                self.get_logger().warning(
+                    f"no state from the sim for {silent:.1f} s; waiting for it "
+                    f"(buffer kept: {self._agent.buffer_size} transitions)")
+                self._discard_episode("the sim went silent")
                 self._abandon_reset()
-            if now - self._waiting_since > self._sim_timeout and self._reset_stamp is not None:
-                self._reset_stamp = None  # its state never came (the sim restarted); reset again
-            if self._reset_future is None and self._reset_stamp is None:
-                self._request_reset()
+                self._parts.clear()
+            elif now - self._lost_logged_at >= 2 * WARNING_PERIOD:
+                self.get_logger().warning(f"still waiting for the sim ({silent:.0f} s)")
+            else:
+                return
+            self._lost_logged_at = now
+            return
+        if self._episode is not None:
+            return
+        if self._reset_future is not None and now - self._reset_requested_at > self._sim_timeout:
+            self.get_logger().warning("reset got no answer in time; asking again")
+            self._abandon_reset()
+        if now - self._waiting_since > self._sim_timeout and self._reset_stamp is not None:
+            self._reset_stamp = None  # its state never came (the sim restarted); reset again
+        if self._reset_future is None and self._reset_stamp is None:
+            self._request_reset()
 
     def _abandon_reset(self) -> None:
         if self._reset_future is not None:
@@ -604,8 +600,7 @@ class PolicyNode(Node):
                     self._actor, self._staged_actor = loaded.make_actor(), loaded.make_actor()
                     self._staged_phase, self._staged_fresh = loaded.phase, False
             summary = self._agent_summary(loaded)
-        with self._state_lock:
-            self._discard_episode("loading a checkpoint")
+        self._discard_episode("loading a checkpoint")
         self._publish_phase(loaded.phase)
         response.success, response.message = True, f"loaded {path} ({summary})"
         self.get_logger().info(response.message)
