@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -27,7 +28,7 @@ def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
         cwd=REPO_ROOT, env=ros_env(), capture_output=True, text=True, timeout=400)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     for name in ("policy", "fault_injector", "sim", "recorder"):
-        assert f"stopped {name} (exit code 0)" in result.stdout
+        assert f"stopped {name} (exit code 0)" in result.stdout, result.stdout[-3000:] + result.stderr[-3000:]
     assert f"/{STEPS} env steps | episode" in result.stdout  # progress lines
     assert "fault 'actuator_damage' switched on at" in result.stdout
 
@@ -70,6 +71,31 @@ def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
     assert json.loads((out / "run.json").read_text())["fault_step"] == STEPS // 2
     assert {p.name for p in (out / "logs").iterdir()} == {"recorder.log", "sim.log", "fault_injector.log",
                                                          "policy.log"}
+
+
+def test_ctrl_c_stops_every_node_cleanly_and_still_reports(tmp_path: Path) -> None:
+    """Ctrl-C in the middle of training: exit status 130, every node stopped with exit code 0, a report."""
+    out = tmp_path / "run"
+    job = subprocess.Popen(
+        [sys.executable, "-m", "winflow_ros.main_job", "--steps", "100000", "--out", str(out),
+         "--domain-id", os.environ["ROS_DOMAIN_ID"]],
+        cwd=REPO_ROOT, env=ros_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        for line in job.stdout:  # the first progress line comes after 10 episodes
+            lines.append(line)
+            if "/100000 env steps | episode" in line:
+                job.send_signal(signal.SIGINT)
+                break
+        output = "".join(lines) + job.communicate(timeout=120)[0]
+    finally:
+        job.kill()
+    assert job.returncode == 130, output[-3000:]
+    assert "[main_job] SIGINT: stopping the nodes, reporting what was recorded" in output
+    for name in ("policy", "fault_injector", "sim", "recorder"):
+        assert f"stopped {name} (exit code 0)" in output, output[-3000:]
+    assert "Traceback" not in output
+    assert "- episodes: " in (out / "report.md").read_text()
 
 
 def test_launch_file_starts_the_four_nodes_with_existing_parameter_files() -> None:

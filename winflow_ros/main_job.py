@@ -38,7 +38,7 @@ from std_srvs.srv import SetBool, Trigger
 from sim_bridge.faults import FAULT_NAMES
 from winflow_ros.analysis import BagError, analyze
 from winflow_ros.flownets.config import VARIANTS
-from winflow_ros.processes import start_process_group, stop_process_group
+from winflow_ros.processes import StopRequest, catch_stop_signals, start_process_group, stop_process_group
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "winflow_ros"
@@ -51,6 +51,10 @@ PROGRESS_PERIOD = 10.0  # s between two progress lines at most
 
 class RunError(RuntimeError):
     """The run cannot go on; the message says which part failed."""
+
+
+class Interrupted(Exception):
+    """SIGINT or SIGTERM reached the job: stop the nodes in order and report what was recorded."""
 
 
 def config_dir() -> Path:
@@ -118,7 +122,8 @@ def run_environment(domain_id: int) -> dict[str, str]:
 class Monitor:
     """The job's own ROS node: follows learning/episode and fault_events, sets the fault, checks the graph."""
 
-    def __init__(self) -> None:
+    def __init__(self, stop_request: StopRequest) -> None:
+        self._stop_request = stop_request
         self.node = rclpy.create_node("winflow_main_job")
         self.episodes: list[dict] = []
         self.fault_events: list[dict] = []
@@ -134,17 +139,26 @@ class Monitor:
         self.episodes.append(json.loads(msg.data))
 
     def spin(self, seconds: float) -> None:
+        """Handle what arrives within `seconds`; Interrupted once a stop signal came."""
         rclpy.spin_once(self.node, timeout_sec=seconds)
+        if self._stop_request:
+            raise Interrupted(self._stop_request.name)
 
     def service_ready(self, service: str) -> bool:
         return any(name == service for name, _ in self.node.get_service_names_and_types())
 
     def _call(self, client, request, timeout: float = 10.0):
-        if not client.wait_for_service(timeout_sec=timeout):
-            raise RunError(f"{client.srv_name} is not available")
+        deadline = time.monotonic() + timeout
+        while not client.service_is_ready():
+            if time.monotonic() > deadline:
+                raise RunError(f"{client.srv_name} is not available")
+            self.spin(0.1)
         future = client.call_async(request)
-        rclpy.spin_until_future_complete(self.node, future, timeout_sec=timeout)
+        deadline = time.monotonic() + timeout
+        while not future.done() and time.monotonic() < deadline:
+            self.spin(0.1)
         if future.result() is None:
+            client.remove_pending_request(future)
             raise RunError(f"{client.srv_name} did not answer")
         return future.result()
 
@@ -266,45 +280,50 @@ def run(args: argparse.Namespace) -> int:
           f"{args.warmup_steps}, variant {args.variant}, "
           + (f"fault {args.fault} at {fault_step} env steps" if fault_step is not None else "no fault"))
 
-    # Ctrl-C stays a KeyboardInterrupt here (the nodes are stopped in order, the report still written).
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    monitor = Monitor()
-    started: list[Child] = []
-    status = 0
-    try:
-        recorder = children["recorder"]
-        recorder.start(env)
-        started.append(recorder)
-        # Its service comes up after its subscriptions: then it is ready to record.
-        wait_for("the recorder", lambda: monitor.service_ready("/recorder/matched_publishers"), monitor, started)
-        print(f"[main_job] recorder is up, writing {bag}")
-        for name in ("sim", "fault_injector"):
-            children[name].start(env)
-            started.append(children[name])
-        wait_for("the sim and the fault injector", lambda: monitor.service_ready("/reacher_sim/pause")
-                 and monitor.service_ready("/fault_injector/set_parameters"), monitor, started)
-        # The paused sim holds the run until the recorder has matched every publisher of it.
-        monitor.pause_sim(True)
-        children["policy"].start(env)
-        started.append(children["policy"])
-        wait_for("the policy", lambda: monitor.node.count_publishers("/learning/episode") > 0, monitor, started)
-        wait_for("the recorder to hear every node", monitor.recorder_hears_everyone, monitor, started)
-        monitor.pause_sim(False)
-        print("[main_job] sim, fault injector and policy started, the recorder hears them all; training")
-        status = train(args, monitor, started, fault_step)
-        print(f"[main_job] policy: {monitor.save_checkpoint()}")
-    except RunError as error:
-        print(f"[main_job] error: {error}", file=sys.stderr)
-        status = 1
-    except KeyboardInterrupt:
-        print("[main_job] interrupted: stopping the nodes, reporting what was recorded")
-        status = 130
-    finally:
-        for child in reversed(started):  # policy first, recorder last, so the bag holds everything
-            code = child.stop()
-            print(f"[main_job] stopped {child.name} (exit code {code})")
-        monitor.close()
-        rclpy.try_shutdown()
+    # Ctrl-C or SIGTERM: the nodes are stopped in order and the report is still written.
+    with catch_stop_signals() as stop_request:
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        monitor = Monitor(stop_request)
+        started: list[Child] = []
+        status = 0
+        try:
+            recorder = children["recorder"]
+            recorder.start(env)
+            started.append(recorder)
+            # Its service comes up after its subscriptions: then it is ready to record.
+            wait_for("the recorder", lambda: monitor.service_ready("/recorder/matched_publishers"), monitor, started)
+            print(f"[main_job] recorder is up, writing {bag}")
+            for name in ("sim", "fault_injector"):
+                children[name].start(env)
+                started.append(children[name])
+            wait_for("the sim and the fault injector", lambda: monitor.service_ready("/reacher_sim/pause")
+                     and monitor.service_ready("/fault_injector/set_parameters"), monitor, started)
+            # The paused sim holds the run until the recorder has matched every publisher of it.
+            monitor.pause_sim(True)
+            children["policy"].start(env)
+            started.append(children["policy"])
+            wait_for("the policy", lambda: monitor.node.count_publishers("/learning/episode") > 0, monitor, started)
+            wait_for("the recorder to hear every node", monitor.recorder_hears_everyone, monitor, started)
+            monitor.pause_sim(False)
+            print("[main_job] sim, fault injector and policy started, the recorder hears them all; training")
+            status = train(args, monitor, started, fault_step)
+            print(f"[main_job] policy: {monitor.save_checkpoint()}")
+        except RunError as error:
+            print(f"[main_job] error: {error}", file=sys.stderr)
+            status = 1
+        except Interrupted as stop:
+            print(f"[main_job] {stop}: stopping the nodes, reporting what was recorded")
+            status = 128 + int(stop_request.signum)
+        finally:
+            for child in reversed(started):  # policy first, recorder last, so the bag holds everything
+                code = child.stop()
+                print(f"[main_job] stopped {child.name} (exit code {code})")
+                if code != 0:
+                    print(f"[main_job] error: {child.name} did not stop cleanly; the end of its log:\n"
+                          f"{child.log_tail()}", file=sys.stderr)
+                    status = status or 1
+            monitor.close()
+            rclpy.try_shutdown()
     if not bag.exists():
         return status or 1
     try:

@@ -666,7 +666,7 @@ def _point(msg: PointStamped) -> np.ndarray:
 
 
 def main(args: list[str] | None = None) -> None:
-    spin_node(NODE_NAME, PolicyNode, before_destroy=PolicyNode.stop_training, args=args)
+    spin_node(NODE_NAME, PolicyNode, before_destroy=lambda node, _executor: node.stop_training(), args=args)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,10 @@
-"""Starting and stopping child node processes the way a terminal does (no ROS import).
+"""Starting and stopping node processes the way a terminal does (no ROS import).
 
 Children run in process groups of their own (a Ctrl-C meant for one node reaches only that node)
 and, on Linux, get SIGTERM when the process that started them dies, even by SIGKILL: a killed main
-job or test never leaves a sim or policy running on its ROS domain.
+job or test never leaves a sim or policy running on its ROS domain. A stopping process catches
+SIGINT and SIGTERM as a flag it polls between callbacks (catch_stop_signals), never as an
+exception raised wherever its main thread happens to be.
 """
 from __future__ import annotations
 
@@ -11,8 +13,10 @@ import os
 import signal
 import subprocess
 import sys
-from typing import IO, Callable, Sequence
+from contextlib import contextmanager
+from typing import IO, Callable, Iterator, Sequence
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _PR_SET_PDEATHSIG = 1
 # Resolved once in the parent: the function that runs between fork and exec must not import or allocate.
 _prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
@@ -59,3 +63,38 @@ def stop_process_group(process: subprocess.Popen, timeout: float,
                 pass
             process.wait(timeout=timeout)
     return process.returncode
+
+
+class StopRequest:
+    """Which stop signal arrived (None: none yet); true once one did."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def __bool__(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum is not None else "no signal"
+
+
+@contextmanager
+def catch_stop_signals() -> Iterator[StopRequest]:
+    """While active, SIGINT and SIGTERM only set the StopRequest it yields; then the old handlers return.
+
+    Python runs a handler between two bytecodes of the main thread, even inside a C extension's
+    callback into Python: raising there (KeyboardInterrupt) can break the extension's call, while
+    setting a flag cannot.
+    """
+    request = StopRequest()
+
+    def record(signum: int, _frame: object) -> None:
+        request.signum = signum
+
+    previous = {signum: signal.signal(signum, record) for signum in STOP_SIGNALS}
+    try:
+        yield request
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)

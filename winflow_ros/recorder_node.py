@@ -12,21 +12,21 @@ from __future__ import annotations
 
 import importlib
 import json
-import signal
 import time
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 from std_srvs.srv import Trigger
+
+from winflow_ros.node_main import InvalidParameterError, spin_node
 
 NODE_NAME = "recorder"
 STORAGE_PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
@@ -97,7 +97,7 @@ class Recorder(Node):
             read_only=True, description="rosbag2 storage plugin: mcap or sqlite3"))
         storage_name = storage.value
         if storage_name not in STORAGE_PLUGINS:
-            raise ValueError(f"storage must be one of {sorted(STORAGE_PLUGINS)}, got {storage_name!r}")
+            raise InvalidParameterError(f"storage must be one of {sorted(STORAGE_PLUGINS)}, got {storage_name!r}")
         self.bag_path = Path(output.value or f"winflow_bag_{datetime.now():%Y%m%d_%H%M%S}").resolve()
         self._typestore = get_typestore(Stores.ROS2_JAZZY)
         self._writer = Writer(self.bag_path, version=BAG_VERSION, storage_plugin=STORAGE_PLUGINS[storage_name])
@@ -173,34 +173,24 @@ class Recorder(Node):
         self._writer.close()
 
 
-def main(args: list[str] | None = None) -> None:
-    # Own signal handling: rclpy's would shut the context down at once and drop what is still queued.
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+def drain_and_close(recorder: Recorder, executor: SingleThreadedExecutor) -> None:
+    """Write what arrived before the stop (until no message came for DRAIN_QUIET s), then close the bag."""
     try:
-        recorder = Recorder()
-    except (ValueError, WriterError) as error:
-        rclpy.logging.get_logger(NODE_NAME).error(str(error))
-        rclpy.try_shutdown()
-        raise SystemExit(2) from None
-    stop_requested = []
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop_requested.append(True))
-    try:
-        while not stop_requested:
-            rclpy.spin_once(recorder, timeout_sec=0.1)
-        # Write what arrived before the stop: spin until no message came for DRAIN_QUIET seconds.
         now = time.monotonic()
         deadline, quiet_since, written = now + DRAIN_TIMEOUT, now, recorder.message_count
         while now < deadline and now - quiet_since < DRAIN_QUIET:
-            rclpy.spin_once(recorder, timeout_sec=0.05)
+            executor.spin_once(timeout_sec=0.05)
             now = time.monotonic()
             if recorder.message_count != written:
                 quiet_since, written = now, recorder.message_count
     finally:
         recorder.close_bag()
-        recorder.destroy_node()
-        rclpy.try_shutdown()
-    rclpy.logging.get_logger(NODE_NAME).info(f"wrote {recorder.message_count} messages to {recorder.bag_path}")
+    recorder.get_logger().info(f"wrote {recorder.message_count} messages to {recorder.bag_path}")
+
+
+def main(args: list[str] | None = None) -> None:
+    spin_node(NODE_NAME, Recorder, startup_errors=(InvalidParameterError, WriterError), before_destroy=drain_and_close,
+              args=args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,92 @@
+"""Every node stops cleanly on SIGINT and SIGTERM while it is busy taking messages (exit code 0, no traceback).
+
+A stop signal that arrives while rclpy converts a taken message used to surface as
+"RuntimeError: Unable to convert call argument '0' to Python object" (exit code 1). A flood of
+messages keeps each node's main thread in exactly that code, so the signal lands there often.
+"""
+from __future__ import annotations
+
+import os
+import random
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from geometry_msgs.msg import PointStamped
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from ros_helpers import node_process, ros_node, wait_until
+
+pytestmark = pytest.mark.ros_graph
+
+STOPS_PER_NODE = 4
+STOP_TIMEOUT = 15.0  # s
+FLOOD_AFTER_SIGNAL = 0.2  # s: the flood goes on while the signal is handled
+
+
+def _joint_state(stamp_ns: int) -> JointState:
+    msg = JointState(name=["joint0", "joint1"], position=[0.1, 0.2], velocity=[0.0, 0.0], effort=[0.0, 0.0])
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    return msg
+
+
+def _point(stamp_ns: int) -> PointStamped:
+    msg = PointStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    msg.point.x, msg.point.y = 0.1, 0.1
+    return msg
+
+
+def _command(_stamp_ns: int) -> Float64MultiArray:
+    return Float64MultiArray(data=[0.3, -0.3])
+
+
+# node module, its arguments, the topics to flood with one message factory each
+NODES = {
+    "sim": ("sim_bridge.sim_node", ["-p", "mode:=lockstep"], {"joint_commands": (Float64MultiArray, _command)}),
+    "policy": ("winflow_ros.policy_node", [], {"joint_states": (JointState, _joint_state),
+                                               "target": (PointStamped, _point),
+                                               "fingertip": (PointStamped, _point)}),
+    "recorder": ("winflow_ros.recorder_node", [], {"joint_states": (JointState, _joint_state),
+                                                   "joint_commands": (Float64MultiArray, _command)}),
+}
+
+
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("name", sorted(NODES))
+def test_node_stops_cleanly_while_flooded(name: str, stop_signal: signal.Signals, tmp_path: Path) -> None:
+    module, args, topics = NODES[name]
+    rng = random.Random(f"{name}-{stop_signal}")
+    with ros_node(f"flood_{name}") as node:
+        publishers = {topic: (node.create_publisher(msg_type, topic, 10), factory)
+                      for topic, (msg_type, factory) in topics.items()}
+        for attempt in range(STOPS_PER_NODE):
+            ros_args = list(args)
+            if name == "recorder":
+                ros_args += ["-p", f"output:={tmp_path / f'bag{attempt}'}"]
+            log_path = tmp_path / f"{name}{attempt}.log"
+            with node_process(module, ["--ros-args", *ros_args], log_path=log_path) as proc:
+                wait_until(lambda: all(pub.get_subscription_count() > 0 for pub, _ in publishers.values()),
+                           60.0, what=f"{name} to subscribe")
+                stamp = time.time_ns()
+                signal_at = time.monotonic() + 0.3 + rng.random() * 0.7
+                signalled_at = None
+                while proc.poll() is None:
+                    now = time.monotonic()
+                    if signalled_at is None and now >= signal_at:
+                        os.killpg(proc.pid, stop_signal)
+                        signalled_at = now
+                    assert signalled_at is None or now - signalled_at < STOP_TIMEOUT, \
+                        f"{name} did not stop within {STOP_TIMEOUT:.0f} s of {stop_signal.name}"
+                    if signalled_at is not None and now - signalled_at > FLOOD_AFTER_SIGNAL:
+                        time.sleep(0.01)  # the recorder writes what is queued until its topics fall quiet
+                        continue
+                    stamp += 20_000_000
+                    for pub, factory in publishers.values():
+                        pub.publish(factory(stamp))
+                code = proc.returncode
+            log = log_path.read_text(errors="replace")
+            assert code == 0 and "Traceback" not in log, \
+                f"{name}, stop {attempt + 1}: exit code {code} after {stop_signal.name}:\n{log[-3000:]}"
