@@ -67,6 +67,9 @@ def test_node_stops_cleanly_while_flooded(name: str, stop_signal: signal.Signals
             if name == "recorder":
                 ros_args += ["-p", f"output:={tmp_path / f'bag{attempt}'}"]
             log_path = tmp_path / f"{name}{attempt}.log"
+            # The last attempt's node must have left the graph, or its match would count as the new one's.
+            wait_until(lambda: all(pub.get_subscription_count() == 0 for pub, _ in publishers.values()),
+                       30.0, what=f"the stopped {name} to leave the graph")
             with node_process(module, ["--ros-args", *ros_args], log_path=log_path) as proc:
                 wait_until(lambda: all(pub.get_subscription_count() > 0 for pub, _ in publishers.values()),
                            60.0, what=f"{name} to subscribe")
