@@ -255,6 +255,23 @@ def reference_returns() -> dict[str, float]:
     return result
 
 
+def paired_difference(runs: list[dict], first: str, second: str,
+                      resamples: int = 10_000) -> tuple[float, float, float, int] | None:
+    """Mean over seeds of first's final return minus second's (same seed), with a 95% bootstrap CI.
+
+    Pairing by seed removes what the two runs of one seed share (initial networks, targets); a lower
+    CI bound above -d says `first` is at most d worse. None with fewer than 2 paired seeds.
+    """
+    finals = {(run["name"], run["seed"]): statistics.fmean(m for _, m in run["curve"][-3:]) for run in runs}
+    seeds = sorted(seed for name, seed in finals if name == first and (second, seed) in finals)
+    if len(seeds) < 2:
+        return None
+    differences = np.array([finals[first, seed] - finals[second, seed] for seed in seeds])
+    draws = np.random.default_rng(0).choice(differences, size=(resamples, differences.size)).mean(axis=1)
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return float(differences.mean()), float(low), float(high), len(seeds)
+
+
 def bench_compare(args: argparse.Namespace) -> None:
     configs = [parse_config(spec) for spec in (args.config or ["default:"])]
     jobs = [(name, config.to_dict(), seed, args.steps, args.eval_every) for name, config in configs for seed in args.seeds]
@@ -264,7 +281,7 @@ def bench_compare(args: argparse.Namespace) -> None:
         print(f"  reference, {label}: {value:.2f}")
     if args.jobs > 1:
         with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
-            runs = pool.map(learning_run, jobs)
+            runs = pool.map(learning_run, jobs, chunksize=1)  # one run per task: no idle worker at the end
     else:
         runs = [learning_run(job) for job in jobs]
     base = default_config().to_dict()
@@ -277,6 +294,13 @@ def bench_compare(args: argparse.Namespace) -> None:
         changes = {key: value for key, value in config.to_dict().items() if base[key] != value and key != "seed"}
         print(f"{name:24s} {statistics.fmean(finals):18.2f} +- {spread:5.2f} {statistics.fmean(areas):18.2f} "
               f"{statistics.fmean(run['seconds'] for run in mine):7.0f}  {changes}")
+    reference_name = configs[0][0]
+    for name, _ in configs[1:]:
+        difference = paired_difference(runs, reference_name, name)
+        if difference is not None:
+            mean, low, high, count = difference
+            print(f"{reference_name} - {name}: final return difference {mean:+.2f}, 95% bootstrap CI "
+                  f"[{low:+.2f}, {high:+.2f}] over {count} paired seeds")
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=1))
         print(f"curves written to {args.out}")
