@@ -255,6 +255,11 @@ def reference_returns() -> dict[str, float]:
     return result
 
 
+def final_return(run: dict) -> float:
+    """A run's final return: the mean of its last 3 evaluations."""
+    return statistics.fmean(m for _, m in run["curve"][-3:])
+
+
 def paired_difference(runs: list[dict], first: str, second: str,
                       resamples: int = 10_000) -> tuple[float, float, float, int] | None:
     """Mean over seeds of first's final return minus second's (same seed), with a 95% bootstrap CI.
@@ -262,7 +267,7 @@ def paired_difference(runs: list[dict], first: str, second: str,
     Pairing by seed removes what the two runs of one seed share (initial networks, targets); a lower
     CI bound above -d says `first` is at most d worse. None with fewer than 2 paired seeds.
     """
-    finals = {(run["name"], run["seed"]): statistics.fmean(m for _, m in run["curve"][-3:]) for run in runs}
+    finals = {(run["name"], run["seed"]): final_return(run) for run in runs}
     seeds = sorted(seed for name, seed in finals if name == first and (second, seed) in finals)
     if len(seeds) < 2:
         return None
@@ -288,7 +293,7 @@ def bench_compare(args: argparse.Namespace) -> None:
     print(f"{'config':24s} {'final (mean last 3 evals)':>28s} {'mean over curve':>18s} {'s/run':>7s}  changes")
     for name, config in configs:
         mine = [run for run in runs if run["name"] == name]
-        finals = [statistics.fmean(m for _, m in run["curve"][-3:]) for run in mine]
+        finals = [final_return(run) for run in mine]
         areas = [statistics.fmean(m for _, m in run["curve"]) for run in mine]
         spread = statistics.pstdev(finals) if len(finals) > 1 else 0.0
         changes = {key: value for key, value in config.to_dict().items() if base[key] != value and key != "seed"}

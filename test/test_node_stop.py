@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import random
 import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -43,6 +44,20 @@ def _command(_stamp_ns: int) -> Float64MultiArray:
     return Float64MultiArray(data=[0.3, -0.3])
 
 
+class Flood:
+    """Publishes one message on every topic, as fast as it can, with a new stamp each round."""
+
+    def __init__(self, publishers: dict) -> None:
+        self._publishers = publishers
+        self._stamp = time.time_ns()
+
+    def until(self, deadline: float) -> None:
+        while time.monotonic() < deadline:
+            self._stamp += 20_000_000
+            for publisher, factory in self._publishers.values():
+                publisher.publish(factory(self._stamp))
+
+
 # node module, its arguments, the topics to flood with one message factory each
 NODES = {
     "sim": ("sim_bridge.sim_node", ["-p", "mode:=lockstep"], {"joint_commands": (Float64MultiArray, _command)}),
@@ -73,23 +88,16 @@ def test_node_stops_cleanly_while_flooded(name: str, stop_signal: signal.Signals
             with node_process(module, ["--ros-args", *ros_args], log_path=log_path) as proc:
                 wait_until(lambda: all(pub.get_subscription_count() > 0 for pub, _ in publishers.values()),
                            60.0, what=f"{name} to subscribe")
-                stamp = time.time_ns()
-                signal_at = time.monotonic() + 0.3 + rng.random() * 0.7
-                signalled_at = None
-                while proc.poll() is None:
-                    now = time.monotonic()
-                    if signalled_at is None and now >= signal_at:
-                        os.killpg(proc.pid, stop_signal)
-                        signalled_at = now
-                    assert signalled_at is None or now - signalled_at < STOP_TIMEOUT, \
-                        f"{name} did not stop within {STOP_TIMEOUT:.0f} s of {stop_signal.name}"
-                    if signalled_at is not None and now - signalled_at > FLOOD_AFTER_SIGNAL:
-                        time.sleep(0.01)  # the recorder writes what is queued until its topics fall quiet
-                        continue
-                    stamp += 20_000_000
-                    for pub, factory in publishers.values():
-                        pub.publish(factory(stamp))
-                code = proc.returncode
+                flood = Flood(publishers)
+                flood.until(time.monotonic() + 0.3 + rng.random() * 0.7)
+                os.killpg(proc.pid, stop_signal)
+                signalled_at = time.monotonic()
+                flood.until(signalled_at + FLOOD_AFTER_SIGNAL)
+                # The recorder writes what is queued until its topics fall quiet, then closes the bag.
+                try:
+                    code = proc.wait(timeout=signalled_at + STOP_TIMEOUT - time.monotonic())
+                except subprocess.TimeoutExpired:
+                    pytest.fail(f"{name} did not stop within {STOP_TIMEOUT:.0f} s of {stop_signal.name}")
             log = log_path.read_text(errors="replace")
             assert code == 0 and "Traceback" not in log, \
                 f"{name}, stop {attempt + 1}: exit code {code} after {stop_signal.name}:\n{log[-3000:]}"

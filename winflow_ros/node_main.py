@@ -4,10 +4,10 @@ Stopping: SIGINT (Ctrl-C, `ros2 launch`) and SIGTERM (`ros2 launch` after its gr
 death of a launching process) only set a flag (winflow_ros.processes.catch_stop_signals); the spin
 loop sees it between two callbacks and the node shuts down in order, exit code 0. rclpy's own
 handlers are not used: they raise KeyboardInterrupt wherever the main thread happens to be and
-shut the context down from another thread. Inside a subscription's take_message the KeyboardInterrupt surfaces as
-"RuntimeError: Unable to convert call argument '0' to Python object" (exit code 1: 4 of 29 stops
-of the policy node at the end of a 400-step main job with both cores loaded), and a context shut
-down in the middle of a callback makes its publish fail.
+shut the context down from another thread. Inside a subscription's take_message the
+KeyboardInterrupt surfaces as "RuntimeError: Unable to convert call argument '0' to Python
+object" (exit code 1: 4 of 29 stops of the policy node at the end of a 400-step main job with
+both cores loaded), and a context shut down under a running spin fails it with an RCLError.
 """
 from __future__ import annotations
 
