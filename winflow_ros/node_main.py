@@ -6,8 +6,8 @@ loop sees it between two callbacks and the node shuts down in order, exit code 0
 handlers are not used: they raise KeyboardInterrupt wherever the main thread happens to be and
 shut the context down from another thread. Inside a subscription's take_message the
 KeyboardInterrupt surfaces as "RuntimeError: Unable to convert call argument '0' to Python
-object" (exit code 1: 4 of 29 stops of the policy node at the end of a 400-step main job with
-both cores loaded), and a context shut down under a running spin fails it with an RCLError.
+object" (exit code 1 for the policy node in 1 of 12 and 4 of 29 short main jobs on loaded cores,
+bench/bench_stops.py), and a context shut down under a running spin fails it with an RCLError.
 """
 from __future__ import annotations
 
