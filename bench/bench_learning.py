@@ -41,7 +41,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sim_bridge.gym_env import make_env  # noqa: E402
 from winflow_ros.analysis import SAMPLED_EPISODES  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
-from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
+from winflow_ros.flownets.networks import matmul_precision  # noqa: E402
+from winflow_ros.flownets.trainer import (  # noqa: E402
+    UniformRandomPolicy, ZeroTorquePolicy, evaluate, run_episode,
+)
 
 DEFAULTS = Path(__file__).resolve().parents[1] / "config" / "winflownets.yaml"
 STATE_DIM, ACTION_DIM = 10, 2
@@ -133,6 +136,14 @@ def bench_throughput(args: argparse.Namespace) -> None:
     sac = sac_steps_per_second(args.sac_steps, seed=0)
     print(f"  SB3 SAC (defaults)        : {sac:8.1f} env steps/s over {args.sac_steps} steps after learning_starts")
     print(f"  ratio dual / SAC          : {dual / sac:8.2f}")
+    if config.matmul_precision != "ieee":
+        # The same reduced-precision matrix products given to SAC: how much of the ratio is that setting.
+        ieee = dual_steps_per_second(config.replace(matmul_precision="ieee"), warmup=1000, steps=args.dual_steps, seed=0)
+        print(f"  WINFlowNets dual, ieee    : {ieee:8.1f} env steps/s (matmul_precision ieee: full float32)")
+        with matmul_precision(config.matmul_precision):
+            sac_same = sac_steps_per_second(args.sac_steps, seed=0)
+        print(f"  SB3 SAC, {config.matmul_precision} matmuls      : {sac_same:8.1f} env steps/s")
+        print(f"  ratio at equal precision  : {dual / sac_same:8.2f} ({config.matmul_precision}), {ieee / sac:.2f} (ieee)")
 
 
 # ------------------------------------------------------------------------------------ latency
@@ -248,19 +259,8 @@ def learning_run(job: tuple[str, dict[str, Any], int, int, int]) -> dict[str, An
 
 def reference_returns() -> dict[str, float]:
     """Returns of two fixed policies on the evaluation episodes, for scale: zero torque and uniform random."""
-    env, rng, result = make_env(seed=EVAL_SEED), np.random.default_rng(0), {}
-    for label, policy in (("zero action", lambda: np.zeros(ACTION_DIM, np.float32)),
-                          ("uniform random", lambda: rng.uniform(-1, 1, ACTION_DIM).astype(np.float32))):
-        returns = []
-        for index in range(10):
-            env.reset(seed=EVAL_SEED + index)
-            total, done = 0.0, False
-            while not done:
-                _, reward, terminated, truncated, _ = env.step(policy())
-                total, done = total + reward, terminated or truncated
-            returns.append(total)
-        result[label] = float(np.mean(returns))
-    return result
+    policies = {"zero action": ZeroTorquePolicy(ACTION_DIM), "uniform random": UniformRandomPolicy(ACTION_DIM)}
+    return {label: evaluate(make_env(seed=EVAL_SEED), policy, 10, EVAL_SEED)[0] for label, policy in policies.items()}
 
 
 def final_return(run: dict) -> float:

@@ -21,14 +21,17 @@ flow_eps: 1.0                   # exp_dense, sparse_terminal: epsilon in log(eps
 
 # sampling
 candidate_actions: 1000         # M: uniform candidates per action selection
-flow_actions: 8                 # K: uniform actions per state in the flow-matching loss (exp_return: G parents)
-outflow_actions: 8              # exp_return: uniform child actions per state in the outflow
+flow_actions: 4                 # K: uniform actions per state in the flow-matching loss (exp_return: G parents)
+outflow_actions: 32             # exp_return: uniform child actions per state in the outflow
+outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)
+outflow_local_width: 0.2        # exp_return: half-width of the box around a_{t+1} they are drawn in
 
 # networks (ReLU MLPs)
 flow_hidden: 128
 flow_layers: 2
 retrieval_hidden: 128
 retrieval_layers: 3
+matmul_precision: bf16          # float32 matrix products: bf16 (bfloat16 factors, float32 sums; 2-2.5x faster with AMX) | ieee
 
 # optimisation (Adam)
 flow_lr: 0.001

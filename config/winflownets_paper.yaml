@@ -23,11 +23,14 @@ flow_eps: 1.0                   # CFlowNets' epsilon
 candidate_actions: 1000
 flow_actions: 32                # K (exp_dense: uniform actions of inflow and outflow)
 outflow_actions: 8              # (exp_return only)
+outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)
+outflow_local_width: 0.2        # exp_return: half-width of the box around a_{t+1} they are drawn in
 
 flow_hidden: 128
 flow_layers: 2
 retrieval_hidden: 128
 retrieval_layers: 3
+matmul_precision: ieee          # full float32 (the preset reproduces the earlier runs bitwise)
 
 flow_lr: 0.0003
 retrieval_lr: 0.0003

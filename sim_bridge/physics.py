@@ -97,6 +97,10 @@ class ReacherPhysics:
         """The live simulation data, for reading."""
         return self._data
 
+    def exceeds_torque_limit(self, action: np.ndarray) -> bool:
+        """True when step() would clamp this (validated) action: some component outside the control range."""
+        return bool(np.any(action < self._ctrl_low) or np.any(action > self._ctrl_high))
+
     @property
     def actuator_scales(self) -> tuple[float, ...]:
         """Current gain scale per actuator (1.0 = undamaged)."""

@@ -60,6 +60,7 @@ class ReacherSimNode(Node):
         self._steps = 0
         self._resets = 0
         self._dropped = 0
+        self._clamped = 0  # valid commands outside [-1, 1], applied clamped
         self._dropped_at_last_diagnostics = 0
         self._last_drop_reason = ""
         self._ignored_while_paused = 0
@@ -197,6 +198,11 @@ class ReacherSimNode(Node):
                 f"dropped joint command ({error}); {self._dropped} dropped so far",
                 throttle_duration_sec=DROP_WARNING_PERIOD)
             return
+        if self._physics.exceeds_torque_limit(action):
+            self._clamped += 1
+            self.get_logger().warning(
+                f"joint command {action.tolist()} clamped to the torque limit [-1, 1]; {self._clamped} clamped so far",
+                throttle_duration_sec=DROP_WARNING_PERIOD)
         if self._param("mode") == "realtime":
             self._action = action
             self._last_command_wall = time.monotonic()
@@ -289,6 +295,7 @@ class ReacherSimNode(Node):
             "resets": str(self._resets),
             "dropped_commands": str(self._dropped),
             "last_drop_reason": self._last_drop_reason,
+            "clamped_commands": str(self._clamped),
             "ignored_while_paused": str(self._ignored_while_paused),
             "watchdog_engaged": str(self._watchdog_engaged).lower(),
             "fault_active": str(fault_active).lower(),

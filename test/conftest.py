@@ -1,4 +1,4 @@
-"""Test-session setup: DDS on loopback, a ROS domain per test module, one torch thread.
+"""Test-session setup: DDS on loopback, a ROS domain per test module, a ROS_HOME per test, one torch thread.
 
 Runs before any test module imports rclpy, so every node in this process and every child
 process (which inherits os.environ) discovers only peers of its own test module. A node process
@@ -39,3 +39,12 @@ def ros_domain_of_its_own():
         except ProcessLookupError:
             pass
     assert not leaked, f"node processes outlived their test module on ROS domain {domain}: {leaked}"
+
+
+@pytest.fixture(autouse=True)
+def ros_home_of_its_own(tmp_path_factory, monkeypatch):
+    """A fresh ROS_HOME per test: a node started with defaults (the policy's default checkpoint_dir is
+    under it) must neither resume from another test's files nor touch the user's ~/.ros."""
+    home = tmp_path_factory.mktemp("ros_home")
+    monkeypatch.setenv("ROS_HOME", str(home))
+    return home

@@ -11,7 +11,6 @@ from winflow_ros.benchmark.metrics import (
     final_performance,
     sample_efficiency,
     seed_band,
-    t_critical_975,
 )
 
 STEPS = [1000 * index for index in range(12)]
@@ -109,22 +108,26 @@ def test_sample_efficiency_settings_are_validated(values, message):
 def test_curve_metrics_combines_final_performance_and_sample_efficiency():
     means = [-40.0, -4.0, -4.0, -4.0, -4.0, -4.0]
     values = curve_metrics([0, 10, 20, 30, 40, 50], means, SampleEfficiencySettings(window=2))
-    assert values["final_evaluations"] == 6
-    assert values["final_mean"] == pytest.approx(np.mean(means))
-    # final mean -10: band max(0.5, 0.05*10) = 0.5; windows from i=1 sit at -4, 6 away: never stabilised.
-    assert values["sample_efficiency_steps"] is None
+    # The step-0 evaluation (before any training) is never part of the final performance.
+    assert values["final_evaluations"] == 5
+    assert values["final_mean"] == pytest.approx(-4.0)
+    # final mean -4: band max(0.5, 0.05*4) = 0.5; the window means -22, -4, ... are inside from i=1.
+    assert values["sample_efficiency_steps"] == 10
 
 
-def test_seed_band_is_a_student_t_interval():
-    curves = [[1.0, 2.0], [2.0, 4.0], [3.0, 6.0]]
+def test_seed_band_is_a_bootstrap_interval_inside_the_seeds_range():
+    curves = [[1.0, -0.5], [2.0, -4.0], [3.0, -0.2]]
     band = seed_band(curves)
     assert band.n_seeds == 3
-    np.testing.assert_allclose(band.mean, [2.0, 4.0])
-    half = t_critical_975(2) * np.std(curves, axis=0, ddof=1) / math.sqrt(3)
-    np.testing.assert_allclose(band.upper - band.mean, half)
-    np.testing.assert_allclose(band.mean - band.lower, half)
-    assert t_critical_975(2) == pytest.approx(4.303)
-    assert t_critical_975(100) == pytest.approx(1.96)
+    np.testing.assert_allclose(band.mean, [2.0, -1.5666666666666667])
+    assert np.all(band.lower < band.mean) and np.all(band.mean < band.upper)
+    # Unlike a 3-seed t interval (mean + 4.3 standard errors: +2.3 at the second point) it never leaves
+    # the seeds' range, so it never claims a return above 0, the highest possible.
+    assert np.all(band.lower >= np.min(curves, axis=0)) and np.all(band.upper <= np.max(curves, axis=0))
+    assert band.upper[1] < 0
+    # Resampling 3 seeds: the mean's 2.5 % quantile lies between the lowest seed and the mean.
+    assert 1.0 <= band.lower[0] < 1.7 and 2.3 < band.upper[0] <= 3.0
+    np.testing.assert_array_equal(seed_band(curves).lower, band.lower)  # deterministic
 
 
 def test_one_seed_has_no_band():

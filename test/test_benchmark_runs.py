@@ -51,6 +51,9 @@ def test_the_fault_phase_continues_with_the_normal_phase_buffer(method):
     # Same policy, weakened arm: the evaluation at the switch already sees the fault.
     assert fault[0]["eval_mean"] != normal[-1]["eval_mean"]
     assert result["env_steps"] == NORMAL_STEPS + FAULT_STEPS
+    if method.startswith(("winflownets", "cflownets")):  # the sampled return of the last dual episodes
+        counters = result["counters"]
+        assert 0 < counters["sampled_episodes"] <= 20 and -200 < counters["sampled_return"] < 0
 
 
 def test_ppo_has_no_replay_buffer_to_carry():
@@ -121,6 +124,9 @@ def test_a_corrupt_checkpoint_is_refused_and_the_run_starts_over(tmp_path, metho
         ({"fault_steps": 0}, "fault_steps must be a positive multiple"),
         ({"flownets_config": None}, "flownets_config is required"),
         ({"seed": -1}, "seed must be an integer >= 0"),
+        # A budget that ends inside the warm-up would report uniform actions as the trained method.
+        ({"flownets_config": flownets_spec_config(TINY_FLOWNETS.replace(warmup_steps=200), "winflownets", 0)},
+         r"warm-up \(200 env steps of uniform actions\) does not end before the normal phase's 200 steps"),
     ],
 )
 def test_bad_run_specs_are_refused(changes, message):

@@ -57,8 +57,10 @@ def test_the_sweep_writes_a_csv_and_a_json_per_run(sweep):
         if fault_run:
             assert [record["phase_step"] for record in records if record["phase"] == "fault"] == [0, 100]
             assert "normal_phase_metrics" in summary
-        measured = [record["eval_mean"] for record in records if record["phase"] == summary["measured_phase"]]
-        assert summary["metrics"]["final_mean"] == pytest.approx(sum(measured) / len(measured))
+        measured = [record["eval_mean"] for record in records
+                    if record["phase"] == summary["measured_phase"] and record["phase_step"] > 0]
+        assert summary["metrics"]["final_mean"] == pytest.approx(sum(measured) / len(measured))  # never step 0
+        assert summary["metrics"]["final_evaluations"] == len(measured)
     sac = json.loads((out / "runs" / "sac__normal__s0.json").read_text())["method_config"]
     assert (sac["algorithm"], sac["learning_rate"], sac["batch_size"], sac["net_arch"]) == ("SAC", 0.0003, 256, [256, 256])
     assert not any((out / "checkpoints").iterdir())  # resume state is removed once a run is complete

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -92,7 +93,7 @@ def test_actuator_damage_gives_a_quarter_of_the_joint_torque(graph):
     event = switch(graph, fault="actuator_damage")
     assert event["fault"] == "actuator_damage"
     assert event["settings"] == {"actuator_damage.scale": 0.25, "actuator_damage.actuators": [0, 1]}
-    assert isinstance(event["sim_time"], float) and event["step"] == round(event["sim_time"] / 0.02)
+    assert isinstance(event["sim_time"], float) and event["sim_step"] == round(event["sim_time"] / 0.02)
     assert sim_fault_parameters(driver)["actuator_scale"] == [0.25, 0.25]
     damaged = driver.seeded_run(21, COMMANDS[:1])
     assert damaged[0].physics() == nominal[0].physics()  # the same reset state, then the same command
@@ -200,7 +201,7 @@ def test_schedule_switches_at_the_given_sim_step_and_time(graph):
             driver.step((0.1, 0.1))
         wait_until(lambda: len(events.events) > seen, 10, driver.spin, what=f"the scheduled {fault}")
         event = events.events[seen]
-        assert event["fault"] == fault and event["step"] == target_step  # the sim idles at that step
+        assert event["fault"] == fault and event["sim_step"] == target_step  # the sim idles at that step
         assert event["source"].startswith("schedule ")
         assert driver.get_parameters(INJECTOR, ["fault"])["fault"] == fault
     assert sim_fault_parameters(driver) == NOMINAL_SIM_PARAMETERS
@@ -208,7 +209,7 @@ def test_schedule_switches_at_the_given_sim_step_and_time(graph):
     assert result.successful
 
 
-def test_without_its_sim_the_injector_logs_an_error_and_publishes_nothing(graph, logs):
+def test_without_its_sim_the_injector_waits_and_publishes_nothing(graph, logs):
     driver, _ = graph
     sim_before = sim_fault_parameters(driver)
     log = logs / "orphan.log"
@@ -218,8 +219,11 @@ def test_without_its_sim_the_injector_logs_an_error_and_publishes_nothing(graph,
         orphan_events = FaultEvents(driver.node, "orphan/fault_events")
         [result] = driver.set_parameters("orphan_injector", {"fault": "actuator_damage"})
         assert result.successful  # the wanted fault is taken, and applied once the sim appears
-        wait_until(lambda: "not available" in log.read_text(), 20, driver.spin, what="the injector's error")
+        wait_until(lambda: "waiting for the sim (no_such_sim/set_parameters_atomically and /clock) to apply fault "
+                           "'none'" in log.read_text(), 20, driver.spin, what="the injector's waiting line")
+        driver.spin_for(3.0)
         assert orphan_events.events == []
+    assert "[ERROR]" not in log.read_text()  # a sim that is not there yet is waited for, not a failure
     assert sim_fault_parameters(driver) == sim_before
 
 
@@ -232,7 +236,7 @@ def test_the_start_up_fault_is_applied_once_the_sim_appears(graph, logs):
         events = FaultEvents(driver.node, "/late_start/fault_events")
         wait_until(lambda: driver.node.count_publishers("/late_start/fault_events") > 0, 20, driver.spin,
                    what="the injector started before its sim")
-        driver.spin_for(1.0)
+        driver.spin_for(3.0)
         assert events.events == []  # nothing is published while the sim is absent
         with node_process("sim_bridge.sim_node", ["--ros-args", *namespace], log_path=logs / "late_sim.log"):
             wait_until(lambda: events.events, 30, driver.spin, what="the start-up fault once the sim is up")
@@ -240,4 +244,6 @@ def test_the_start_up_fault_is_applied_once_the_sim_appears(graph, logs):
             assert driver.get_parameters("/late_start/reacher_sim", ["actuator_scale"]) == {
                 "actuator_scale": [0.25, 0.25]}
         assert stop_process(injector) == 0  # SIGINT: a clean shutdown
-    assert "Traceback" not in injector_log.read_text()
+    log = injector_log.read_text()
+    assert "Traceback" not in log and "[ERROR]" not in log  # waiting for a starting sim is no failure
+    assert "waiting for the sim" in log and re.search(r"fault 'actuator_damage' applied at sim time \d+\.\d{3} s", log)

@@ -125,6 +125,25 @@ def test_same_seed_same_training_and_different_seed_differs():
     assert not same(train(5), train(6))
 
 
+def test_matmul_precision_applies_to_the_agent_only_and_changes_little():
+    """bf16 factors (float32 sums) move the weights slightly, never the process's own setting."""
+    settings = torch.backends.mkldnn.matmul
+    before = settings.fp32_precision
+
+    def train(precision: str) -> list[torch.Tensor]:
+        agent = WINFlowNetsAgent(small(seed=5, warmup_steps=50, matmul_precision=precision), 10, 2)
+        env = make_env(seed=3)
+        for episode in range(3):
+            run_episode(env, agent, seed=episode)
+            assert settings.fp32_precision == before  # restored after every update and action
+        return parameters(agent.flow) + parameters(agent.retrieval)
+
+    exact, reduced = train("ieee"), train("bf16")
+    for a, b in zip(exact, reduced, strict=True):
+        assert torch.allclose(a, b, rtol=0.05, atol=5e-3)
+    assert same(exact, train("ieee"))
+
+
 def test_evaluation_does_not_shift_the_training_stream():
     def train(evaluate_between: bool) -> list[torch.Tensor]:
         agent = WINFlowNetsAgent(small(warmup_steps=50), 10, 2)

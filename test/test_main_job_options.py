@@ -7,7 +7,9 @@ import pytest
 import yaml
 
 from winflow_ros.flownets import WINFlowNetsConfig
-from winflow_ros.main_job import default_warmup, learning_overrides, parse_args, ros_parameter_text
+from winflow_ros.main_job import (
+    REPO_ROOT, PhaseClock, default_warmup, learning_overrides, parse_args, repository_relative, ros_parameter_text,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -45,3 +47,27 @@ def test_bad_learning_config_is_refused_before_anything_starts(tmp_path: Path, c
 def test_default_warmup_is_the_cores_capped_at_a_fifth() -> None:
     assert default_warmup(30_000) == WINFlowNetsConfig().warmup_steps == 2000
     assert default_warmup(1500) == 300 and default_warmup(100) == 50
+
+
+def test_a_non_empty_out_folder_is_refused(tmp_path: Path, capsys) -> None:
+    (tmp_path / "old_run").mkdir()
+    (tmp_path / "old_run" / "run.json").write_text("{}")
+    with pytest.raises(SystemExit) as stop:
+        parse_args(["--out", str(tmp_path / "old_run")])
+    assert stop.value.code == 2 and "exists and is not an empty folder" in capsys.readouterr().err
+    assert (tmp_path / "old_run" / "run.json").read_text() == "{}"
+    (tmp_path / "empty").mkdir()
+    assert parse_args(["--out", str(tmp_path / "empty")]).out == tmp_path / "empty"
+
+
+def test_run_json_paths_are_relative_to_the_repository() -> None:
+    command = f"{REPO_ROOT}/.venv/bin/python -m winflow_ros.main_job --params-file {REPO_ROOT}/config/sim.yaml /tmp/x"
+    assert repository_relative(command) == ".venv/bin/python -m winflow_ros.main_job --params-file config/sim.yaml /tmp/x"
+
+
+def test_progress_rate_is_the_current_phases_own() -> None:
+    clock = PhaseClock()
+    assert clock.rate({"phase": "warmup", "env_steps": 50}, now=0.0) is None
+    assert clock.rate({"phase": "warmup", "env_steps": 1050}, now=1.0) == 1000.0  # warm-up: fast
+    assert clock.rate({"phase": "dual", "env_steps": 1100}, now=2.0) is None      # a new phase: measured afresh
+    assert clock.rate({"phase": "dual", "env_steps": 1200}, now=4.0) == 50.0

@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
+import signal
 from pathlib import Path
 
 import pytest
@@ -208,11 +210,16 @@ def test_policy_learns_over_ros_saves_loads_and_survives_the_sim_going_away(tmp_
         assert probe.set("checkpoint_dir", str(periodic)).successful
         assert probe.set("checkpoint_every_episodes", 2).successful
         probe.wait(lambda: (periodic / CHECKPOINT_FILE).exists(), 60, "a periodic checkpoint")
-        assert not probe.set("checkpoint_dir", "").successful  # periodic checkpoints need a directory
         assert probe.set("checkpoint_every_episodes", 0).successful
         periodic_agent = WINFlowNetsAgent.load(periodic / CHECKPOINT_FILE)
         assert periodic_agent.episodes % 2 == 0 and periodic_agent.env_steps > saved_steps
         assert periodic_agent.config.flow_actions == 16  # the runtime value set above
+        # An empty checkpoint_dir is the default folder, $ROS_HOME/winflow_policy (conftest: a temporary ROS_HOME).
+        assert probe.set("checkpoint_dir", "").successful
+        default_saved = probe.trigger(probe.save)
+        default_file = Path(os.environ["ROS_HOME"]) / "winflow_policy" / CHECKPOINT_FILE
+        assert default_saved.success and f"saved {default_file} " in default_saved.message, default_saved.message
+        assert WINFlowNetsAgent.load(default_file).env_steps >= periodic_agent.env_steps
 
         # A command the sim never applied (it was paused) is sent again when the sim re-publishes the state.
         from std_srvs.srv import SetBool
@@ -236,9 +243,56 @@ def test_policy_learns_over_ros_saves_loads_and_survives_the_sim_going_away(tmp_
         assert probe.episodes[-1]["buffer_size"] > buffer_while_gone
         assert policy.poll() is None
     log = (tmp_path / "policy.log").read_text()
+    assert re.search(rf"checkpoint {re.escape(str(periodic / CHECKPOINT_FILE))} \| \d+ episodes, \d+ env steps", log)
     assert "no state from the sim" in log and "sim is back" in log
     assert re.search(r"episode \d+ \| env steps \d+ \| phase dual \| return", log)
     assert re.search(r"evaluation episode after \d+ env steps \| return -?\d", log)
+
+
+def test_policy_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path: Path, probe: Probe) -> None:
+    """SIGKILL (no clean shutdown), then the same command again: the agent goes on from the last periodic checkpoint."""
+    checkpoints = tmp_path / "checkpoints"
+    checkpoint = checkpoints / CHECKPOINT_FILE
+    # A progress line every 3 episodes and an evaluation every 3rd dual one: the progress lines must not
+    # fall on the evaluations' turns (6 warm-up episodes, so they would with one count for both).
+    policy_args = ros_args(POLICY_YAML, {**FAST, "checkpoint_dir": checkpoints, "checkpoint_every_episodes": 2,
+                                         "log_every_episodes": 3})
+    with node_process("sim_bridge.sim_node", ros_args(SIM_YAML, {"mode": "lockstep"}), log_path=tmp_path / "sim.log"):
+        with node_process("winflow_ros.policy_node", policy_args, log_path=tmp_path / "policy.log") as policy:
+            probe.wait(lambda: any(e["phase"] == "dual" and e["episode"] >= 9 for e in probe.episodes), 180,
+                       "dual-phase training past a few checkpoints")
+            os.killpg(policy.pid, signal.SIGKILL)
+            assert policy.wait(timeout=10) == -signal.SIGKILL
+        saved = WINFlowNetsAgent.load(checkpoint)  # a kill never leaves a torn file (atomic writes)
+        assert saved.episodes >= 8 and saved.episodes % 2 == 0 and saved.phase == "dual"
+        before = len(probe.episodes)
+        again_log = tmp_path / "policy_again.log"
+        with node_process("winflow_ros.policy_node", policy_args, log_path=again_log):
+            probe.wait(lambda: any(not e["evaluation"] for e in probe.episodes[before:]), 60,
+                       "the resumed agent's first training episode")
+            assert probe.set("training", False).successful  # act only: the progress line says so
+            probe.wait(lambda: "training is off" in again_log.read_text(), 60, "an act-only progress line")
+    first = next(e for e in probe.episodes[before:] if not e["evaluation"])
+    assert (first["episode"], first["env_steps"], first["phase"]) == \
+        (saved.episodes + 1, saved.env_steps + 50, "dual")
+    assert first["buffer_size"] == saved.buffer_size + 50
+    assert (f"resumed from {checkpoint}: phase dual, {saved.episodes} episodes, {saved.env_steps} env steps"
+            in again_log.read_text())
+    assert re.search(r"act-only episode \| return -?[\d.]+ \(argmax of F\) \| training is off: nothing stored or "
+                     r"trained, agent at \d+ episodes", again_log.read_text())
+    assert re.search(r"episode \d+ \| env steps \d+ \| phase dual \| return", (tmp_path / "policy.log").read_text())
+
+    # A checkpoint that cannot be read stops the start (it is never overwritten); resume:=false starts afresh.
+    checkpoint.write_bytes(b"not a checkpoint")
+    with node_process("winflow_ros.policy_node", policy_args, log_path=tmp_path / "corrupt.log") as policy:
+        assert policy.wait(timeout=60) == 2
+    assert f"refusing to start: cannot resume: {checkpoint}" in (tmp_path / "corrupt.log").read_text()
+    assert checkpoint.read_bytes() == b"not a checkpoint"
+    fresh_args = ros_args(POLICY_YAML, {**FAST, "checkpoint_dir": checkpoints, "resume": False})
+    with node_process("winflow_ros.policy_node", fresh_args, log_path=tmp_path / "fresh.log") as policy:
+        wait_until(lambda: "phase warmup" in (tmp_path / "fresh.log").read_text() or policy.poll() is not None, 60,
+                   what="the fresh start")
+        assert policy.poll() is None
 
 
 def test_invalid_states_are_dropped_and_counted(tmp_path: Path, probe: Probe) -> None:

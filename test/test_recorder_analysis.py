@@ -34,7 +34,8 @@ def _episode(index: int, ret: float, phase: str, wall_time: float | None = None,
 
 
 def _fault(name: str, wall_time: float, settings: dict | None = None) -> str:
-    return json.dumps({"fault": name, "settings": settings or {}, "sim_time": 0.0, "step": 0, "wall_time": wall_time})
+    return json.dumps({"fault": name, "settings": settings or {}, "sim_time": 0.0, "sim_step": 0,
+                       "wall_time": wall_time})
 
 
 def write_bag(path: Path, storage: StoragePlugin, records: list[tuple[str, float, str]]) -> Path:
@@ -74,29 +75,34 @@ def test_analysis_of_a_designed_run(tmp_path: Path, storage: StoragePlugin) -> N
 
     assert summary.phases == [("warmup", 0, 1000), ("dual", 1000, 5000)]
     damage, rom = summary.faults
-    assert (damage.event.fault, damage.env_steps) == ("actuator_damage", 2525)  # halfway between ep 50 and 51
+    assert (damage.event.fault, damage.env_steps) == ("actuator_damage", 2500)  # the last episode before it
     assert damage.pre_mean == pytest.approx(-10.0) and damage.pre_count == 10
     assert damage.post_first_mean == pytest.approx(-25.0)
-    # Window of 10 post-switch episodes clear of the -25 ones first at episode 70: 3500 - 2525 steps.
-    assert damage.steps_to_recover == 975
-    assert (rom.event.fault, rom.env_steps, rom.steps_to_recover) == ("reduced_rom", 4025, None)
+    # -10 is above zero torque (-11.8): recovered at -10 - 0.1 x 1.8, so never by falling to zero torque.
+    assert damage.threshold == pytest.approx(-10.18)
+    # Window of 10 post-switch episodes clear of the -25 ones first at episode 70: 3500 - 2500 steps.
+    assert damage.steps_to_recover == 1000
+    assert (rom.event.fault, rom.env_steps, rom.steps_to_recover) == ("reduced_rom", 4000, None)
     assert rom.post_count == 20 and rom.segment_last_mean == pytest.approx(-30.0)
     assert (summary.final_mean, summary.final_count) == (pytest.approx(-30.0), 20)
 
     assert png.read_bytes().startswith(PNG_MAGIC) and png.stat().st_size > 10_000
     text = report.read_text()
-    assert "| 1 | actuator_damage (scale=0.25) | 2525 | -10.00 ± 0.00 (n=10) | -25.00 | -10.00 | 975 |" in text
-    assert "| 2 | reduced_rom | 4025 | -10.00 ± 0.00 (n=10) | -30.00 | -30.00 | not recovered (20 episodes" in text
+    assert ("| 1 | actuator_damage (scale=0.25) | 2500 | -10.00 ± 0.00 (n=10) | -25.00 (n=10) | -10.00 (n=10) "
+            "| -10.18 | 1000 |") in text
+    assert ("| 2 | reduced_rom | 4000 | -10.00 ± 0.00 (n=10) | -30.00 (n=10) | -30.00 (n=10) | -10.18 "
+            "| not recovered (20 episodes") in text
     assert "skipped malformed records: 1" in text
     assert "**-30.00 ± 0.00**" in text
     assert summary.series == "training" and "the bag has no evaluation episodes" in text
 
     record = json.loads((tmp_path / "report" / "summary.json").read_text())
     assert record == {
-        "series": "training", "steps": 5000, "fault": "actuator_damage", "fault_step": 2525,
+        "series": "training", "steps": 5000, "fault": "actuator_damage", "fault_step": 2500,
         "pre_fault_return": -10.0, "post_fault_return": -10.0, "post_fault_first_return": -25.0,
-        "steps_to_recover": 975, "final_performance": -30.0, "final_performance_std": 0.0,
-        "pre_fault_sampled_return": -10.0, "final_sampled_return": -30.0, "window": 10,
+        "steps_to_recover": 1000, "recovery_threshold": pytest.approx(-10.18), "final_performance": -30.0,
+        "final_performance_std": 0.0, "pre_fault_sampled_return": -10.0, "final_sampled_return": -30.0, "window": 10,
+        "act_only_episodes": 0, "restarts": 0,
     }
 
 
@@ -120,28 +126,69 @@ def test_analysis_prefers_the_evaluation_episodes(tmp_path: Path) -> None:
     assert summary.series == "evaluation"
     assert summary.phases == [("warmup", 0, 1000), ("dual", 1000, 5000)]
     (damage,) = summary.faults
-    assert damage.env_steps == 2525  # interpolated between training episodes 50 and 51
+    assert damage.env_steps == 2500  # the training episode that ended last before the switch
     assert (damage.pre_mean, damage.pre_count, damage.post_first_mean) == (pytest.approx(-10.0), 5,
                                                                            pytest.approx(-25.0))
-    # 5 evaluations clear of the -25 ones first at the one after episode 70: 3500 - 2525 steps.
-    assert damage.steps_to_recover == 975
+    # 5 evaluations clear of the -25 ones first at the one after episode 70: 3500 - 2500 steps.
+    assert damage.steps_to_recover == 1000
     assert (summary.final_mean, summary.final_count) == (pytest.approx(-10.0), 10)
     # From the training series the fault would be invisible (-40 throughout, "recovered" at once).
     training_only = analysis.RunLog(bag=run.bag, episodes=run.training_episodes, fault_events=run.fault_events,
                                     skipped_records=0)
     training_summary = analysis.summarize(training_only, window=5, tolerance=0.1, final_episodes=10)
     assert training_summary.series == "training" and training_summary.final_mean == pytest.approx(-40.0)
-    assert training_summary.faults[0].steps_to_recover == 2750 - 2525
+    # (-40 is below zero torque: there the threshold is -40 - 0.1 x 40.)
+    assert training_summary.faults[0].steps_to_recover == 2750 - 2500
 
     text = report.read_text()
     assert "- episodes: 100, env steps: 5000, evaluation episodes: 40" in text
     assert "computed from the evaluation episodes (argmax of F" in text
-    assert "| 1 | actuator_damage | 2525 | -10.00 ± 0.00 (n=5) | -25.00 | -10.00 | 975 |" in text
+    assert "| 1 | actuator_damage | 2500 | -10.00 ± 0.00 (n=5) | -25.00 (n=5) | -10.00 (n=5) | -10.18 | 1000 |" in text
     assert "Mean return of the last 10 evaluation episodes: **-10.00 ± 0.00**" in text
     assert png.read_bytes().startswith(PNG_MAGIC)
     # The evaluation series is drawn: the curve differs from the one of the training episodes alone.
     analysis.plot(training_only, training_summary, tmp_path / "training_only.png")
     assert png.read_bytes() != (tmp_path / "training_only.png").read_bytes()
+
+
+def test_restarts_and_act_only_episodes(tmp_path: Path) -> None:
+    """A policy resumed from an older checkpoint, then run with training off, then restarted afresh: the
+    env-step axis stays monotone, act-only episodes are no training, and the report names each restart."""
+    t0, records = 1000.0, []
+
+    def add(counter: int, ret: float, phase: str, training: bool = True) -> None:
+        record = json.loads(_episode(counter // 50, ret, phase))
+        record.update(env_steps=counter, training=training)
+        records.append(("/learning/episode", t0 + len(records), json.dumps(record)))
+
+    for i in range(1, 41):                 # first run: 2000 steps, warm-up to 500
+        add(50 * i, -40.0 if i <= 10 else -12.0, "warmup" if i <= 10 else "dual")
+    for i in range(31, 41):                # killed at 2000, resumed from its checkpoint at 1500
+        add(50 * i, -8.0, "dual")
+    for _ in range(5):                     # training off: counters frozen at 2000
+        add(2000, -5.0, "dual", training=False)
+    for i in range(1, 11):                 # restarted without its checkpoint: a fresh agent
+        add(50 * i, -40.0, "warmup")
+    png, report, summary = analysis.analyze(write_bag(tmp_path / "bag", StoragePlugin.MCAP, records),
+                                            tmp_path / "report", final_episodes=20)
+    run = analysis.read_bag(tmp_path / "bag")
+    steps = [e.env_steps for e in run.training_episodes]
+    assert steps == sorted(steps) and steps[-1] == 3000 and len(steps) == 60
+    assert [(r.env_steps, r.from_agent_steps, r.to_agent_steps) for r in run.restarts] == [(2000, 2000, 1500),
+                                                                                         (2500, 2000, 0)]
+    assert [e.env_steps for e in run.act_only_episodes] == [2500] * 5
+    assert summary.phases == [("warmup", 0, 500), ("dual", 500, 2500), ("warmup", 2500, 3000)]
+    # Final performance of the learned policy: dual-phase training episodes (the act-only ones are not in it).
+    assert (summary.final_mean, summary.final_count) == (pytest.approx((10 * -12.0 + 10 * -8.0) / 20), 20)
+    text = report.read_text()
+    assert "act-only episodes (training off: argmax of F, nothing stored, not in any figure below): 5, " \
+           "mean return -5.00" in text
+    assert "policy restart at env step 2000: its counters went back from 2000 to 1500 env steps (resumed" in text
+    assert "policy restart at env step 2500: its counters went back from 2000 to 0 env steps (a fresh agent)" in text
+    assert "| warmup | 2500 - 3000 |" in text
+    record = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert (record["act_only_episodes"], record["restarts"], record["steps"]) == (5, 2, 3000)
+    assert png.read_bytes().startswith(PNG_MAGIC)
 
 
 def test_a_fault_before_any_episode_has_no_baseline(tmp_path: Path) -> None:
@@ -266,6 +313,48 @@ def test_recorder_keeps_every_message_of_live_publishers(tmp_path: Path, storage
     assert "- episodes: 40, env steps: 2000" in report
     assert "| 1 | actuator_damage | 2000 |" in report  # the switch came after the last episode
     assert (out / analysis.CURVE_PNG).read_bytes().startswith(PNG_MAGIC)
+
+
+def test_recorder_stops_soon_while_publishers_go_on(tmp_path: Path) -> None:
+    """Stopped while a publisher keeps sending (as in `ros2 launch`, where every node gets the signal): it
+    writes what was published before the stop, drops what comes after it, and does not wait for quiet."""
+    import os
+    import signal
+
+    import rclpy
+    from rclpy.qos import QoSProfile
+    from std_msgs.msg import String
+
+    bag = tmp_path / "bag"
+    rclpy.init()
+    node = rclpy.create_node("recorder_stop_publisher")
+    sent: list[tuple[int, float]] = []  # (index, wall time when published)
+    try:
+        with node_process("winflow_ros.recorder_node", ["--ros-args", "-p", f"output:={bag}"],
+                          log_path=tmp_path / "recorder.log") as recorder:
+            chatter = node.create_publisher(String, "learning/episode", QoSProfile(depth=1000))
+            wait_until(lambda: chatter.get_subscription_count() >= 1, 30,
+                       lambda: rclpy.spin_once(node, timeout_sec=0.05), "the recorder to subscribe")
+            signalled_at = exited_at = None
+            while exited_at is None and len(sent) < 20_000:
+                sent.append((len(sent), time.time()))
+                chatter.publish(String(data=str(sent[-1][0])))
+                time.sleep(0.002)
+                if signalled_at is None and len(sent) == 300:
+                    os.killpg(recorder.pid, signal.SIGINT)
+                    signalled_at = time.time()
+                if signalled_at is not None and recorder.poll() is not None:
+                    exited_at = time.time()
+            assert exited_at is not None and recorder.returncode == 0
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()
+    # The old drain waited for 0.3 s without any message, i.e. its 10 s limit under a publisher that goes on.
+    assert exited_at - signalled_at < 5.0
+    with AnyReader([bag]) as reader:
+        recorded = {int(reader.deserialize(raw, c.msgtype).data) for c, _, raw in reader.messages()}
+    assert {i for i, t in sent if t < signalled_at} <= recorded  # nothing published before the stop is lost
+    assert not recorded & {i for i, t in sent if t > signalled_at + 1.0}  # the recording ends at the stop
 
 
 def _subscriptions_of(node, name: str) -> list[tuple[str, list[str]]]:

@@ -71,11 +71,15 @@ def test_seed_parameter_reproduces_a_trajectory_bit_for_bit(sim):
     assert stamps == sorted(set(stamps))  # every published state has its own, later stamp
 
 
-def test_commands_are_clamped_to_unit_torque(sim):
+def test_commands_are_clamped_to_unit_torque_counted_and_logged(sim, sim_log):
+    clamped_before = int(sim.next_diagnostics()["clamped_commands"])
     clamped = sim.seeded_run(3, [(5.0, -7.0), (1e9, -1e9)])
     unit = sim.seeded_run(3, [(1.0, -1.0), (1.0, -1.0)])
     assert [s.physics() for s in clamped] == [s.physics() for s in unit]
     assert clamped[-1].effort == (200.0, -200.0)
+    wait_until(lambda: int(sim.next_diagnostics()["clamped_commands"]) == clamped_before + 2, 10,
+               what="the clamped count")  # the unit commands are at the limit, not over it
+    wait_until(lambda: "clamped to the torque limit [-1, 1]" in sim_log.read_text(), 10, what="the clamp warning")
 
 
 def test_invalid_commands_are_dropped_counted_and_change_nothing(sim, sim_log):

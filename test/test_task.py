@@ -111,3 +111,20 @@ def test_task_layer_imports_no_ros():
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
+
+
+def test_zero_torque_return_is_the_measured_level() -> None:
+    """task.ZERO_TORQUE_RETURN (the analysis's recovery floor) against zero torque on 200 fresh resets."""
+    from sim_bridge.gym_env import make_env
+
+    env = make_env(seed=0)
+    returns = []
+    for index in range(200):
+        env.reset(seed=20_000 + index)
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+            total, done = total + reward, terminated or truncated
+        returns.append(total)
+    # Standard error of 200 resets is about 0.33 (per-episode std 4.65).
+    assert abs(np.mean(returns) - task.ZERO_TORQUE_RETURN) < 1.0

@@ -5,14 +5,23 @@ Reads any rosbag2 bag (MCAP or sqlite3; the recorder's or one from `ros2 bag rec
 (std_msgs/String JSON, one per fault switch). Episodes and fault events are put on one time line
 by wall-clock time: a record's own `wall_time` (the policy and the fault injector stamp theirs when
 they publish), else the bag's receive time. Sim time is not used because it restarts when the sim
-does. A fault's env step is interpolated between the ends of the episodes around it.
+does. A fault's env step is the env steps of the last training episode that ended before the switch
+(the main job switches between episodes, so this is the step it printed).
+
+Restarts: a policy that restarts (fresh, or resumed from a checkpoint older than its last episode)
+sends counters that go back. The env-step axis stays monotone: the restarted agent's steps continue
+from where the bag's last episode before the restart ended, and the report lists each restart.
+Act-only episodes (`"training": false`: argmax of F, nothing stored, counters frozen) are no
+training and no evaluation: they are counted, reported and drawn apart.
 
 Recovery after a fault switch (docs/policy.md): with W = `window` episodes and pre-fault
 average P = mean return of the last W episodes that ended before the switch (after the previous
 switch), the arm has recovered at the first post-switch episode i at which the mean return of
-post-switch episodes i-W+1..i is >= P - tolerance * |P|. Steps to recover = env steps at the end of
-episode i minus env steps at the switch; 'not recovered' if that never happens before the next
-switch or the end of the bag. An episode counts as post-switch if it ended after the switch.
+post-switch episodes i-W+1..i is >= the threshold P - tolerance * (P - Z) when P is above the
+zero-torque level Z (task.ZERO_TORQUE_RETURN), so that falling back to "send no torque" is never
+recovery, else P - tolerance * |P|. Steps to recover = env steps at the end of episode i minus env
+steps at the switch; 'not recovered' if that never happens before the next switch or the end of
+the bag. An episode counts as post-switch if it ended after the switch.
 
 Series: the policy node runs an evaluation episode (argmax of F, not stored or trained on,
 `"evaluation": true`) every `eval_every_episodes` dual-phase episodes; training episodes sample
@@ -23,6 +32,7 @@ training episodes; the report says which. The curve shows both.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -31,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from winflow_ros import task
 from winflow_ros.atomic_file import atomic_write_bytes
 
 EPISODE_TOPIC = "learning/episode"
@@ -59,6 +70,18 @@ class Episode:
     losses: dict[str, float] = field(default_factory=dict)
     buffer_size: int | None = None
     evaluation: bool = False  # deterministic (argmax of F), not trained on
+    training: bool = True  # False: an act-only episode (the policy's `training` parameter off)
+    agent_env_steps: int | None = None  # the record's own counter (env_steps is the bag's monotone axis)
+
+
+@dataclass(frozen=True)
+class Restart:
+    """A point where the policy's counters went back: it restarted, fresh or from an older checkpoint."""
+
+    time: float
+    env_steps: int  # bag axis where the restarted agent goes on
+    from_agent_steps: int
+    to_agent_steps: int  # the restarted agent's counter at its start
 
 
 @dataclass(frozen=True)
@@ -80,14 +103,19 @@ class RunLog:
     fault_events: list[FaultEvent]
     skipped_records: int
     pretrain_episodes: int = 0
+    restarts: list[Restart] = field(default_factory=list)
 
     @property
     def training_episodes(self) -> list[Episode]:
-        return [e for e in self.episodes if not e.evaluation]
+        return [e for e in self.episodes if not e.evaluation and e.training]
 
     @property
     def evaluation_episodes(self) -> list[Episode]:
         return [e for e in self.episodes if e.evaluation]
+
+    @property
+    def act_only_episodes(self) -> list[Episode]:
+        return [e for e in self.episodes if not e.training]
 
 
 @dataclass(frozen=True)
@@ -100,8 +128,11 @@ class FaultReport:
     pre_std: float | None
     pre_count: int
     post_first_mean: float | None
+    post_first_count: int
     segment_last_mean: float | None
+    segment_last_count: int
     post_count: int
+    threshold: float | None  # the return the post-switch moving average must reach to count as recovered
     steps_to_recover: int | None
 
 
@@ -167,12 +198,36 @@ def read_bag(bag: Path) -> RunLog:
         raise BagError(f"{bag}: damaged bag ({type(error).__name__}: {error})") from None
     # cflownets pretrain episodes are data for G only and not counted in env steps (the curve starts at 0).
     trained = sorted((e for e in episodes if e.phase != "pretrain"), key=lambda e: e.time)
-    if not any(not e.evaluation for e in trained):
-        raise BagError(f"{bag}: {EPISODE_TOPIC} holds no valid episode records beyond pretraining "
-                       f"({len(episodes)} pretrain, {skipped} malformed)")
+    if not any(not e.evaluation and e.training for e in trained):
+        raise BagError(f"{bag}: {EPISODE_TOPIC} holds no valid training episode records beyond pretraining "
+                       f"({len(episodes)} pretrain or act-only, {skipped} malformed)")
     events.sort(key=lambda e: e.time)
-    return RunLog(bag=bag, episodes=trained, fault_events=events, skipped_records=skipped,
-                  pretrain_episodes=len(episodes) - len(trained))
+    monotone, restarts = monotone_steps(trained)
+    return RunLog(bag=bag, episodes=monotone, fault_events=events, skipped_records=skipped,
+                  pretrain_episodes=len(episodes) - len(trained), restarts=restarts)
+
+
+def monotone_steps(episodes: list[Episode]) -> tuple[list[Episode], list[Restart]]:
+    """Episodes (time order) on a monotone env-step axis, and the restarts where their counters went back.
+
+    After a restart the agent's counter c maps to c + offset, the offset chosen so that the restarted
+    agent's start (c minus the first episode's own steps, 0 for an evaluation or act-only one) falls
+    where the last episode before the restart ended.
+    """
+    placed: list[Episode] = []
+    restarts: list[Restart] = []
+    offset, last_counter = 0, None
+    for episode in episodes:
+        counter = episode.env_steps
+        if last_counter is not None and counter < last_counter:
+            own_steps = task.EPISODE_STEPS if episode.training and not episode.evaluation else 0
+            start = placed[-1].env_steps
+            offset = start - (counter - own_steps)
+            restarts.append(Restart(time=episode.time, env_steps=start, from_agent_steps=last_counter,
+                                    to_agent_steps=counter - own_steps))
+        last_counter = counter
+        placed.append(dataclasses.replace(episode, env_steps=counter + offset, agent_env_steps=counter))
+    return placed, restarts
 
 
 def _json_object(text: str) -> dict | None:
@@ -202,7 +257,8 @@ def _episode(text: str, receive_time: float) -> Episode | None:
     return Episode(index=int(record.get("episode", -1)), env_steps=int(steps), ret=ret,
                    phase=str(record.get("phase", "unknown")), time=wall if wall is not None else receive_time,
                    losses={k: v for k, v in losses.items() if _finite(v) is not None},
-                   buffer_size=record.get("buffer_size"), evaluation=record.get("evaluation") is True)
+                   buffer_size=record.get("buffer_size"), evaluation=record.get("evaluation") is True,
+                   training=record.get("training") is not False)
 
 
 def _fault_event(text: str, receive_time: float) -> FaultEvent | None:
@@ -227,10 +283,18 @@ def fault_switches(events: list[FaultEvent]) -> list[FaultEvent]:
 
 
 def env_steps_at(time: float, episodes: list[Episode]) -> int:
-    """Env steps at a wall-clock time, interpolated between the ends of the episodes around it (0 before the first)."""
-    times = [e.time for e in episodes]
-    steps = [e.env_steps for e in episodes]
-    return int(round(float(np.interp(time, times, steps, left=0.0))))
+    """The fault step of a switch at a wall-clock time: env steps of the last training episode that
+    ended by then (0 before the first)."""
+    return max((e.env_steps for e in episodes if e.time <= time), default=0)
+
+
+def recovery_threshold(pre_mean: float, tolerance: float, zero_torque: float = task.ZERO_TORQUE_RETURN) -> float:
+    """The return a post-fault moving average must reach: within `tolerance` of the pre-fault margin over
+    zero torque when the policy was better than zero torque (so falling back to zero torque never
+    counts), else within tolerance x |P| of the pre-fault level P."""
+    if pre_mean > zero_torque:
+        return pre_mean - tolerance * (pre_mean - zero_torque)
+    return pre_mean - tolerance * abs(pre_mean)
 
 
 def phase_spans(episodes: list[Episode]) -> list[tuple[str, int, int]]:
@@ -271,17 +335,23 @@ def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episo
         post, post_steps = returns[post_mask], np.array([e.env_steps for e in episodes])[post_mask]
         switch_steps = env_steps_at(event.time, training)
         pre_mean = float(pre.mean()) if len(pre) else None
+        threshold = None if pre_mean is None else recovery_threshold(pre_mean, tolerance)
         steps_to_recover = None
-        if pre_mean is not None and len(post) >= window:
-            recovered = np.nonzero(_moving_average(post, window) >= pre_mean - tolerance * abs(pre_mean))[0]
+        if threshold is not None and len(post) >= window:
+            recovered = np.nonzero(_moving_average(post, window) >= threshold)[0]
             if len(recovered):
                 steps_to_recover = int(post_steps[recovered[0] + window - 1]) - switch_steps
         reports.append(FaultReport(
             event=event, env_steps=switch_steps, pre_mean=pre_mean,
             pre_std=float(pre.std()) if len(pre) else None, pre_count=len(pre),
             post_first_mean=float(post[:window].mean()) if len(post) else None,
+            post_first_count=len(post[:window]),
             segment_last_mean=float(post[-window:].mean()) if len(post) else None,
-            post_count=len(post), steps_to_recover=steps_to_recover))
+            segment_last_count=len(post[-window:]),
+            post_count=len(post), threshold=threshold, steps_to_recover=steps_to_recover))
+    if series == "training":  # warm-up and pretrain act uniformly: no final figure of the learned policy
+        trained = returns[[e.phase == "dual" for e in episodes]]
+        returns = trained if len(trained) else returns
     final = returns[-final_episodes:]
     return Summary(phases=phase_spans(training), faults=reports, final_mean=float(final.mean()),
                    final_std=float(final.std()), final_count=len(final), window=window, tolerance=tolerance,
@@ -315,6 +385,14 @@ def plot(run: RunLog, summary: Summary, path: Path) -> None:
     if evaluation:
         axes.plot([e.env_steps for e in evaluation], [e.ret for e in evaluation], "D-", color="#8e44ad", ms=4,
                   lw=1.2, label="evaluation episode return (argmax of F)")
+    act_only = run.act_only_episodes
+    if act_only:
+        axes.plot([e.env_steps for e in act_only], [e.ret for e in act_only], "x", color="#16a085", ms=5,
+                  label=f"act-only episodes, training off ({len(act_only)}, at the frozen step)")
+    for k, restart in enumerate(run.restarts):
+        axes.axvline(restart.env_steps, color="#555555", lw=1.0, ls=":",
+                     label="policy restart (counters went back)" if k == 0 else None)
+    axes.axhline(task.ZERO_TORQUE_RETURN, color="#333333", lw=0.8, ls="-.", label="zero torque level")
     for report in summary.faults:
         axes.axvline(report.env_steps, color="#c0392b", lw=1.5, ls="--")
         axes.annotate(f"fault: {report.event.fault}", (report.env_steps, 1.0),
@@ -352,6 +430,12 @@ def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
         + (f", pretrain episodes (G's data, not counted): {run.pretrain_episodes}" if run.pretrain_episodes else "")
         + (f", skipped malformed records: {run.skipped_records}" if run.skipped_records else ""),
         f"- fault events in bag: {len(run.fault_events)}, fault switches: {len(summary.faults)}",
+        *([f"- act-only episodes (training off: argmax of F, nothing stored, not in any figure below): "
+           f"{len(run.act_only_episodes)}, mean return {np.mean([e.ret for e in run.act_only_episodes]):.2f}"]
+          if run.act_only_episodes else []),
+        *[f"- policy restart at env step {r.env_steps}: its counters went back from {r.from_agent_steps} to "
+          f"{r.to_agent_steps} env steps ({'a fresh agent' if r.to_agent_steps == 0 else 'resumed from a checkpoint'}); "
+          "the env-step axis goes on from the last episode before it" for r in run.restarts],
         "",
         "## Phases",
         "",
@@ -368,19 +452,21 @@ def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
         lines += [
             f"| # | fault | env step | return before (last {summary.window} ep., mean ± std) "
             f"| return after (first {summary.window} ep.) | return at segment end (last {summary.window} ep.) "
-            "| steps to recover |",
-            "| --- | --- | --- | --- | --- | --- | --- |",
+            "| recovery threshold | steps to recover |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         for k, r in enumerate(summary.faults, 1):
             before = "n/a" if r.pre_mean is None else f"{r.pre_mean:.2f} ± {r.pre_std:.2f} (n={r.pre_count})"
+            after = "n/a" if r.post_first_mean is None else f"{r.post_first_mean:.2f} (n={r.post_first_count})"
+            end = "n/a" if r.segment_last_mean is None else f"{r.segment_last_mean:.2f} (n={r.segment_last_count})"
             if r.steps_to_recover is not None:
                 recover = str(r.steps_to_recover)
             elif r.pre_mean is None:
                 recover = "n/a (no episode before the switch)"
             else:
                 recover = f"not recovered ({r.post_count} episodes after the switch)"
-            lines.append(f"| {k} | {_fault_label(r.event)} | {r.env_steps} | {before} | "
-                         f"{_number(r.post_first_mean)} | {_number(r.segment_last_mean)} | {recover} |")
+            lines.append(f"| {k} | {_fault_label(r.event)} | {r.env_steps} | {before} | {after} | {end} | "
+                         f"{_number(r.threshold)} | {recover} |")
     else:
         lines.append("No fault switch in this bag.")
     lines += [
@@ -398,9 +484,12 @@ def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
         "",
         f"Recovery ({summary.series} episodes): with W = {summary.window} episodes and P = mean return of the last W episodes that ended "
         "before the switch (since the previous switch), the arm has recovered at the first post-switch episode "
-        f"at which the mean return of the last W post-switch episodes is >= P - {summary.tolerance:g} × |P|. "
+        "at which the mean return of the last W post-switch episodes reaches the recovery threshold: "
+        f"P - {summary.tolerance:g} × (P - Z) when P is above the zero-torque level Z = {task.ZERO_TORQUE_RETURN} "
+        f"(falling back to zero torque is never recovery), else P - {summary.tolerance:g} × |P|. "
         "Steps to recover = env steps at the end of that episode minus env steps at the switch (so at least "
-        "W episodes); 'not recovered' if it does not happen before the next switch or the end of the bag.",
+        "W episodes); 'not recovered' if it does not happen before the next switch or the end of the bag. "
+        "The env step of a switch is that of the last training episode that ended before it.",
         "",
     ]
     return "\n".join(lines)
@@ -429,11 +518,14 @@ def summary_record(run: RunLog, summary: Summary) -> dict:
         "post_fault_return": first.segment_last_mean if first else None,
         "post_fault_first_return": first.post_first_mean if first else None,
         "steps_to_recover": first.steps_to_recover if first else None,
+        "recovery_threshold": first.threshold if first else None,
         "final_performance": summary.final_mean,
         "final_performance_std": summary.final_std,
         "pre_fault_sampled_return": _mean_or_none(before) if first else None,
         "final_sampled_return": _mean_or_none([e.ret for e in training[-SAMPLED_EPISODES:]]),
         "window": summary.window,
+        "act_only_episodes": len(run.act_only_episodes),
+        "restarts": len(run.restarts),
     }
 
 
@@ -457,7 +549,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="output directory (default: the bag's parent directory)")
     parser.add_argument("--window", type=int, default=10, help="episodes in the recovery moving average")
     parser.add_argument("--tolerance", type=float, default=0.1,
-                        help="recovered when within this fraction of |pre-fault average|")
+                        help="recovered when within this fraction of the pre-fault margin over zero torque")
     parser.add_argument("--final-episodes", type=int, default=20, help="episodes in the final performance")
     args = parser.parse_args(argv)
     try:

@@ -38,7 +38,7 @@ FAULT_EVENTS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SYNC_PERIOD = 0.5  # s (wall): how often a fault the sim has not confirmed yet is retried
 APPLY_TIMEOUT = 5.0  # s (wall): a request the sim has not answered by then is abandoned and retried
-ABSENT_GRACE = 2.0  # s (wall): the sim may be starting; only then is its absence an error
+WAITING_WARNING_PERIOD = 30.0  # s (wall): a sim absent this long is worth a warning (it may still be starting)
 
 
 def sim_parameter_values(spec: FaultSpec) -> dict[str, list[float]]:
@@ -84,7 +84,7 @@ class FaultInjectorNode(Node):
         self._desired_source = "startup"  # what asked for the wanted fault: a parameter set or a schedule entry
         self._switch_source = "parameter"
         self._in_flight: tuple[FaultSpec, str, float, Future] | None = None
-        self._absent_since: float | None = None
+        self._waiting_since: float | None = None  # when _sync last found the sim absent (None: it is there)
         self._sim_time: float | None = None
         self._schedule = FaultSchedule(_schedule_switches(self.get_parameter("schedule").value))
 
@@ -190,16 +190,22 @@ class FaultInjectorNode(Node):
                                     f"fault {spec.name!r} not applied, retrying")
         if any(_same_switch(self._desired, spec) for spec in (self._applied, self._refused)):
             return
-        if not self._client.service_is_ready():
+        if not self._client.service_is_ready() or self._sim_time is None:
+            # Not a failure: the sim is starting (or restarting). The fault is applied, with its sim time,
+            # once its parameter service and /clock are there.
             now = time.monotonic()
-            self._absent_since = self._absent_since or now
-            if now - self._absent_since >= ABSENT_GRACE:
-                self.get_logger().error(
-                    f"sim parameter service {self._client.srv_name} is not available: fault "
-                    f"{self._desired.name!r} not applied, nothing published; it is applied when the sim appears",
-                    throttle_duration_sec=10.0)
+            if self._waiting_since is None:
+                self._waiting_since = now
+                self.get_logger().info(f"waiting for the sim ({self._client.srv_name} and /clock) "
+                                       f"to apply fault {self._desired.name!r}")
+            elif now - self._waiting_since >= WAITING_WARNING_PERIOD:
+                self.get_logger().warning(
+                    f"still no sim after {now - self._waiting_since:.0f} s: fault {self._desired.name!r} not applied "
+                    "yet, nothing published", throttle_duration_sec=WAITING_WARNING_PERIOD)
             return
-        self._absent_since = None
+        if self._waiting_since is not None:
+            self._waiting_since = None
+            self.get_logger().info(f"sim found at sim time {self._sim_time:.3f} s")
         request = SetParametersAtomically.Request(parameters=[
             Parameter(name, Parameter.Type.DOUBLE_ARRAY, value).to_parameter_msg()
             for name, value in sim_parameter_values(self._desired).items()
@@ -228,13 +234,15 @@ class FaultInjectorNode(Node):
             "fault": spec.name,
             "settings": fault_settings(spec),
             "sim_time": sim_time,
-            "step": None if sim_time is None else round(sim_time / ReacherPhysics.control_dt),
+            # The sim's clock in control periods (resets advance it too): what `step=n` schedule entries
+            # count. Not the policy's env steps, which reports use as the fault step.
+            "sim_step": round(sim_time / ReacherPhysics.control_dt),
             "wall_time": time.time(),
             "source": source,
             "sim_parameters": sim_parameter_values(spec),
         }
         self._events_pub.publish(String(data=json.dumps(event)))
-        self.get_logger().info(f"fault {spec.name!r} applied at sim time {sim_time}")
+        self.get_logger().info(f"fault {spec.name!r} applied at sim time {sim_time:.3f} s")
 
 
 def main(args: list[str] | None = None) -> None:

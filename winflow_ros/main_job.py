@@ -259,27 +259,53 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if not 0 <= args.domain_id <= 232:
         parser.error("--domain-id must lie in 0..232")
     args.out = args.out or Path("runs") / datetime.now().strftime("%Y%m%d_%H%M%S")
+    if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
+        parser.error(f"--out {args.out} exists and is not an empty folder; choose a new one")
     return args
 
 
-def _progress(episode: dict, steps: int, started: float) -> str:
-    elapsed = time.monotonic() - started
-    rate = episode["env_steps"] / elapsed if elapsed > 0 else 0.0
-    eta = (steps - episode["env_steps"]) / rate if rate > 0 else float("nan")
+def repository_relative(text: str) -> str:
+    """text with every path under the repository written relative to it (run.json stays valid on another machine)."""
+    return text.replace(f"{REPO_ROOT}{os.sep}", "")
+
+
+class PhaseClock:
+    """Env steps per second within the current phase, for the progress line's rate and ETA.
+
+    The phases run at very different rates (uniform warm-up actions train only G), so a rate over the
+    whole run misjudges the rest of it.
+    """
+
+    def __init__(self) -> None:
+        self.phase: str | None = None
+        self._start: tuple[float, int] = (0.0, 0)
+
+    def rate(self, episode: dict, now: float) -> float | None:
+        """The current phase's rate after this episode; None until the phase has two episodes."""
+        if episode["phase"] != self.phase:
+            self.phase, self._start = episode["phase"], (now, episode["env_steps"])
+            return None
+        started, steps = self._start
+        return (episode["env_steps"] - steps) / (now - started) if now > started else None
+
+
+def _progress(episode: dict, steps: int, rate: float | None) -> str:
     losses = " ".join(f"{k} {v:.3g}" for k, v in episode["losses"].items() if v is not None and k.endswith("loss"))
+    if not rate:
+        pace = "rate: measuring"
+    else:
+        eta = (steps - episode["env_steps"]) / rate
+        # Warm-up trains G only: the dual phase after it is slower, so its ETA is a lower bound.
+        pace = f"{rate:.0f} steps/s ({episode['phase']}) | eta {'>= ' if episode['phase'] != 'dual' else ''}{eta:.0f} s"
     return (f"[main_job] {episode['env_steps']}/{steps} env steps | episode {episode['episode']} | "
             f"phase {episode['phase']}{' (evaluation)' if episode.get('evaluation') else ''} | "
-            f"return {episode['return']:.2f} | {losses} | "
-            f"{rate:.0f} steps/s | eta {eta:.0f} s")
+            f"return {episode['return']:.2f} | {losses} | {pace}")
 
 
 def run(args: argparse.Namespace) -> int:
     """The whole job; 0 when the run and its report are complete."""
     out = args.out.resolve()
     bag = out / "bag"
-    if bag.exists():
-        print(f"[main_job] error: {bag} exists; choose a new --out", file=sys.stderr)
-        return 2
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     env = run_environment(args.domain_id)
@@ -302,10 +328,11 @@ def run(args: argparse.Namespace) -> int:
                         logs / "policy.log"),
     }
     (out / "run.json").write_text(json.dumps({
-        "command": shlex.join([sys.executable, "-m", "winflow_ros.main_job", *sys.argv[1:]]),
+        "cwd": "the repository root: paths under it are relative to it",
+        "command": repository_relative(shlex.join([sys.executable, "-m", "winflow_ros.main_job", *sys.argv[1:]])),
         "steps": args.steps, "warmup_steps": args.warmup_steps, "fault": args.fault, "fault_at": args.fault_at,
         "fault_step": fault_step, "variant": args.variant, "seed": args.seed, "domain_id": args.domain_id,
-        "nodes": {name: shlex.join(child.command) for name, child in children.items()},
+        "nodes": {name: repository_relative(shlex.join(child.command)) for name, child in children.items()},
     }, indent=2))
     print(f"[main_job] ROS_DOMAIN_ID={args.domain_id}, output {out}; {args.steps} env steps, warm-up "
           f"{args.warmup_steps}, variant {args.variant}, "
@@ -377,7 +404,8 @@ def run(args: argparse.Namespace) -> int:
 
 def train(args: argparse.Namespace, monitor: Monitor, children: list[Child], fault_step: int | None) -> int:
     """Follow the policy's episodes; switch the fault at fault_step; return once --steps are done."""
-    started = last_progress = last_episode_time = time.monotonic()
+    last_progress = last_episode_time = time.monotonic()
+    clock = PhaseClock()
     switched = confirmed = False
     seen = 0
     while True:
@@ -394,8 +422,9 @@ def train(args: argparse.Namespace, monitor: Monitor, children: list[Child], fau
             seen, last_episode_time = len(monitor.episodes), now
             latest = monitor.episodes[-1]
             done = latest["env_steps"] >= args.steps
+            rate = clock.rate(latest, now)
             if seen % 10 == 0 or now - last_progress > PROGRESS_PERIOD or done:
-                print(_progress(latest, args.steps, started), flush=True)
+                print(_progress(latest, args.steps, rate), flush=True)
                 last_progress = now
             if fault_step is not None and not switched and latest["env_steps"] >= fault_step:
                 monitor.set_fault(args.fault)

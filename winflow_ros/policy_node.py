@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import queue
 import threading
 import time
@@ -52,6 +53,7 @@ NODE_NAME = "winflow_policy"
 MODES = ("lockstep", "realtime")
 ACTION_SIZE = 2
 CHECKPOINT_FILE = "winflow_policy.ckpt"
+CHECKPOINT_SUBDIR = "winflow_policy"  # the default checkpoint_dir, under ROS_HOME (as ROS's own log folder)
 CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(WINFlowNetsConfig))
 PHASE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STATE_PARTS = ("joint_states", "target", "fingertip")
@@ -64,6 +66,14 @@ MAX_PENDING_STAMPS = 16  # incomplete states kept while their other parts are on
 # or the sim was paused): send it again. The sim re-publishes only after republish_period (0.5 s)
 # without publishing, so a command merely on its way is never doubled.
 RESEND_AFTER = 0.25  # s (wall)
+
+
+def checkpoint_directory(value: str) -> Path:
+    """The folder a checkpoint_dir value names: "" is $ROS_HOME/winflow_policy (ROS_HOME defaults to ~/.ros,
+    where ROS keeps its logs); ~ and $VARIABLES are expanded."""
+    if not value:
+        return Path(os.environ.get("ROS_HOME") or "~/.ros").expanduser() / CHECKPOINT_SUBDIR
+    return Path(os.path.expandvars(value)).expanduser()
 
 
 def stamp_ns(msg: JointState | PointStamped) -> int:
@@ -125,8 +135,7 @@ class PolicyNode(Node):
         # Locks, against the realtime training thread only (every callback runs on the one executor
         # thread): _agent_lock (the agent) before _actor_lock (realtime actor swap) when both are held.
         self._agent_lock = threading.Lock()
-        self._agent = WINFlowNetsAgent(self._config, task.OBSERVATION_SIZE, ACTION_SIZE)
-        self._agent.set_training(self._param("training"))
+        self._agent = self._initial_agent()
         self._agent_generation = 0
         # Realtime: control acts with _actor; the trainer refreshes _staged_actor and flags it, and
         # the next episode start swaps the two (under _actor_lock, a reference swap).
@@ -158,6 +167,7 @@ class PolicyNode(Node):
         self._resent_commands = 0
         self._last_command_at = -math.inf
         self._finished_episodes = 0  # all episodes this node completed (pretrain ones too)
+        self._reported_episodes = 0  # training and act-only episodes: the progress-line cadence (not evaluations)
         self._dual_episodes = 0  # dual-phase episodes completed (training and evaluation): the evaluation cadence
         self._recent_returns: deque[float] = deque(maxlen=10)  # of training episodes
         self._last_eval_return: float | None = None
@@ -209,8 +219,11 @@ class PolicyNode(Node):
         self.declare_parameter("training", True, ParameterDescriptor(
             description="store transitions and train; false: act only, deterministically (argmax of F)"))
         self.declare_parameter("checkpoint_dir", "", ParameterDescriptor(
-            description=f"directory of {CHECKPOINT_FILE} for ~/save_checkpoint, ~/load_checkpoint and periodic "
-                        "checkpoints; empty: no checkpoints"))
+            description=f"directory of {CHECKPOINT_FILE} for ~/save_checkpoint, ~/load_checkpoint, periodic "
+                        f"checkpoints and resuming; empty: $ROS_HOME/{CHECKPOINT_SUBDIR} (~/.ros/{CHECKPOINT_SUBDIR})"))
+        self.declare_parameter("resume", True, ParameterDescriptor(
+            description=f"at start, continue from {CHECKPOINT_FILE} in checkpoint_dir when there is one; "
+                        "false: always start a new agent", read_only=True))
         self.declare_parameter("checkpoint_every_episodes", 0, ParameterDescriptor(
             description="write a checkpoint every this many trained episodes; 0: only on ~/save_checkpoint",
             integer_range=[IntegerRange(from_value=0, to_value=1_000_000, step=1)]))
@@ -234,6 +247,38 @@ class PolicyNode(Node):
     def _param(self, name: str):
         return self.get_parameter(name).value
 
+    def _initial_agent(self) -> WINFlowNetsAgent:
+        """The checkpoint's agent when resume is on and checkpoint_dir holds one, else a new agent.
+
+        A checkpoint that cannot be read or does not fit the fixed parameters stops the start-up
+        (it is never overwritten by a fresh agent's periodic checkpoints).
+        """
+        path = self._checkpoint_path()
+        if not (self._param("resume") and path.exists()):
+            agent = WINFlowNetsAgent(self._config, task.OBSERVATION_SIZE, ACTION_SIZE)
+            agent.set_training(self._param("training"))
+            return agent
+        try:
+            agent = self._fitting_checkpoint(path)
+        except CheckpointError as error:
+            raise InvalidParameterError(
+                f"cannot resume: {error}. Move the file away, set another checkpoint_dir or resume:=false") from None
+        self.get_logger().info(f"resumed from {path}: {self._agent_summary(agent)}")
+        return agent
+
+    def _fitting_checkpoint(self, path: Path) -> WINFlowNetsAgent:
+        """The agent saved at path, with this node's runtime fields and `training` (CheckpointError if it
+        cannot be read or its fixed fields differ from this node's parameters)."""
+        loaded = WINFlowNetsAgent.load(path)
+        mismatched = [f"{name}: checkpoint {getattr(loaded.config, name)!r}, node {getattr(self._config, name)!r}"
+                      for name in CONFIG_FIELDS
+                      if name not in RUNTIME_FIELDS and getattr(loaded.config, name) != getattr(self._config, name)]
+        if mismatched:
+            raise CheckpointError(f"{path} does not fit this node's fixed parameters: " + "; ".join(mismatched))
+        loaded.config = self._config
+        loaded.set_training(self._param("training"))
+        return loaded
+
     def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         """On-set: the config's validation for learning fields, the node's for the rest; a refusal changes nothing."""
         changes = {p.name: p.value for p in parameters if p.name in CONFIG_FIELDS}
@@ -243,11 +288,6 @@ class PolicyNode(Node):
                 self._config.replace(**changes)
             if values.get("mode", "lockstep") not in MODES:
                 raise ValueError(f"mode must be one of {', '.join(MODES)}, got {values['mode']!r}")
-            if {"checkpoint_dir", "checkpoint_every_episodes"} & values.keys():
-                directory = values.get("checkpoint_dir", self._param("checkpoint_dir"))
-                if values.get("checkpoint_every_episodes", self._param("checkpoint_every_episodes")) > 0 \
-                        and not directory:
-                    raise ValueError("periodic checkpoints (checkpoint_every_episodes > 0) need a checkpoint_dir")
             every_eval = values.get("eval_every_episodes", 0)
             if isinstance(every_eval, bool) or not isinstance(every_eval, int) or every_eval < 0:
                 raise ValueError(f"eval_every_episodes must be an int >= 0, got {every_eval!r}")
@@ -508,7 +548,7 @@ class PolicyNode(Node):
             every = self._param("checkpoint_every_episodes")
             checkpoint = every > 0 and agent.training and not episode.evaluation and agent.episodes % every == 0
             if checkpoint:
-                self._save_checkpoint(agent)
+                self._periodic_checkpoint(agent)
         self._finished_episodes += 1
         if episode.evaluation:
             self._last_eval_return = episode.episode_return
@@ -526,7 +566,14 @@ class PolicyNode(Node):
             self.get_logger().info(f"evaluation episode after {record['env_steps']} env steps | "
                                    f"return {record['return']:.2f} (argmax of F, not stored)")
             return
-        if self._finished_episodes % self._param("log_every_episodes"):
+        # Evaluations are not counted here, so a progress line falls on no evaluation's turn.
+        self._reported_episodes += 1
+        if self._reported_episodes % self._param("log_every_episodes"):
+            return
+        if not record["training"]:
+            self.get_logger().info(
+                f"act-only episode | return {record['return']:.2f} (argmax of F) | training is off: nothing "
+                f"stored or trained, agent at {record['episode']} episodes, {record['env_steps']} env steps")
             return
         count = len(self._recent_returns)
         losses = " ".join(f"{k} {'n/a' if v is None else f'{v:.4g}'}" for k, v in record["losses"].items())
@@ -548,10 +595,16 @@ class PolicyNode(Node):
     # ---- checkpoints ------------------------------------------------------------------------
 
     def _checkpoint_path(self) -> Path:
-        directory = self._param("checkpoint_dir")
-        if not directory:
-            raise CheckpointError("checkpoint_dir is not set")
-        return Path(directory) / CHECKPOINT_FILE
+        return checkpoint_directory(self._param("checkpoint_dir")) / CHECKPOINT_FILE
+
+    def _periodic_checkpoint(self, agent: WINFlowNetsAgent) -> None:
+        """Write the periodic checkpoint and log it; a failed write is logged, training goes on."""
+        try:
+            path = self._save_checkpoint(agent)
+        except (CheckpointError, OSError) as error:
+            self.get_logger().error(f"periodic checkpoint not written: {error}")
+            return
+        self.get_logger().info(f"checkpoint {path} | {agent.episodes} episodes, {agent.env_steps} env steps")
 
     def _save_checkpoint(self, agent: WINFlowNetsAgent) -> Path:
         path = self._checkpoint_path()
@@ -578,21 +631,14 @@ class PolicyNode(Node):
         node's parameters; the runtime ones and `training` keep the node's current values. A bad
         file or a mismatch leaves the running agent untouched.
         """
+        path = self._checkpoint_path()
         try:  # reading and checking the file needs no lock: the running agent goes on meanwhile
-            path = self._checkpoint_path()
-            loaded = WINFlowNetsAgent.load(path)
-            mismatched = [f"{name}: checkpoint {getattr(loaded.config, name)!r}, node {getattr(self._config, name)!r}"
-                          for name in CONFIG_FIELDS
-                          if name not in RUNTIME_FIELDS and getattr(loaded.config, name) != getattr(self._config, name)]
-            if mismatched:
-                raise CheckpointError("checkpoint does not fit this node's fixed parameters: " + "; ".join(mismatched))
+            loaded = self._fitting_checkpoint(path)
         except CheckpointError as error:
             response.success, response.message = False, f"not loaded, agent unchanged: {error}"
             self.get_logger().error(response.message)
             return response
         with self._agent_lock:
-            loaded.config = self._config
-            loaded.set_training(self._param("training"))
             self._agent = loaded
             self._agent_generation += 1
             if self._realtime:

@@ -28,8 +28,9 @@ winflow_policy:
     # ---- node ----
     mode: lockstep                  # lockstep: train at episode ends | realtime: train in a thread
     training: true                  # false: act only (argmax of F), store and train nothing
-    checkpoint_dir: ""              # directory of winflow_policy.ckpt; empty: no checkpoints
-    checkpoint_every_episodes: 0    # periodic checkpoint every N trained episodes; 0: off
+    checkpoint_dir: ""              # directory of winflow_policy.ckpt; empty: $ROS_HOME/winflow_policy (~/.ros/...)
+    checkpoint_every_episodes: 0    # periodic checkpoint every N trained episodes; 0: only on ~/save_checkpoint
+    resume: true                    # at start, continue from the checkpoint in checkpoint_dir if there is one
     eval_every_episodes: 10         # every Nth dual-phase episode: argmax of F, not stored or trained on; 0: never
     log_every_episodes: 10          # one progress line every N episodes
     sim_node: reacher_sim           # its ~/reset ends each episode

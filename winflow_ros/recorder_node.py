@@ -6,7 +6,8 @@ project's known topics are created at start-up with the QoS their publishers off
 local for `fault_events` and `learning/phase`); other topics in `topics` are subscribed as soon as
 the graph shows their type. `~/matched_publishers` says how many publishers each subscription has
 matched, so a launcher can hold a run until the recorder hears every node. On SIGINT/SIGTERM the
-recorder first writes what is still queued, then closes the bag (metadata.yaml), so it is valid.
+recorder first writes what was published before the stop and is still queued (not what publishers
+send after it), then closes the bag (metadata.yaml), so it is valid.
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ STORAGE_PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 BAG_VERSION = 9  # rosbag2 metadata version written by ROS 2 Jazzy
 QUEUE_DEPTH = 1000  # messages a subscription holds while the recorder catches up (a few s of a run)
 DRAIN_TIMEOUT = 10.0  # s: at most this long writing queued messages after a stop signal
-DRAIN_QUIET = 0.3  # s without a message after which the queues count as drained
+DRAIN_QUIET = 0.3  # s without a message published before the stop, after which the queues count as drained
 
 
 @dataclass(frozen=True)
@@ -105,6 +106,8 @@ class Recorder(Node):
         self._connections: dict[str, object] = {}
         self._topic_subscriptions: dict[str, object] = {}
         self.message_count = 0
+        self._stop_ns: int | None = None  # wall time of the stop: later messages are not this recording's
+        self._last_pre_stop_write = 0.0
         self._pending: list[str] = []
         for topic in topics.value:
             resolved = self.resolve_topic_name(topic)
@@ -128,11 +131,25 @@ class Recorder(Node):
         self._connections[topic] = self._writer.add_connection(
             topic, msgtype, typestore=self._typestore, offered_qos_profiles=[_bag_qos(qos)])
         self._topic_subscriptions[topic] = self.create_subscription(
-            message_class(msgtype), topic, lambda data, t=topic: self._write(t, data), qos, raw=True)
+            message_class(msgtype), topic, lambda data, info, t=topic: self._write(t, data, info), qos, raw=True)
 
-    def _write(self, topic: str, data: bytes) -> None:
+    def _write(self, topic: str, data: bytes, info: dict) -> None:
+        if self._stop_ns is not None:
+            if info["source_timestamp"] > self._stop_ns:
+                return  # published after the stop: the publishers go on, the recording has ended
+            self._last_pre_stop_write = time.monotonic()
         self._writer.write(self._connections[topic], time.time_ns(), data)
         self.message_count += 1
+
+    def stop_recording(self) -> None:
+        """From now on write only what was published before this moment (the drain)."""
+        self._stop_ns = time.time_ns()
+        self._last_pre_stop_write = time.monotonic()
+
+    @property
+    def drained(self) -> bool:
+        """No message published before the stop has arrived for DRAIN_QUIET s: the queues hold none."""
+        return time.monotonic() - self._last_pre_stop_write >= DRAIN_QUIET
 
     def _discover(self) -> None:
         """Subscribe topics not in KNOWN_TOPICS once the graph names their type, with their publishers' QoS."""
@@ -174,15 +191,17 @@ class Recorder(Node):
 
 
 def drain_and_close(recorder: Recorder, executor: SingleThreadedExecutor) -> None:
-    """Write what arrived before the stop (until no message came for DRAIN_QUIET s), then close the bag."""
+    """Write what was published before the stop and is still queued, then close the bag.
+
+    Messages published after the stop are dropped, so publishers that go on (the other nodes of a
+    launch stop at the same time) do not hold the recorder up: it stops DRAIN_QUIET s after the
+    last message from before the stop (DRAIN_TIMEOUT at most).
+    """
     try:
-        now = time.monotonic()
-        deadline, quiet_since, written = now + DRAIN_TIMEOUT, now, recorder.message_count
-        while now < deadline and now - quiet_since < DRAIN_QUIET:
+        recorder.stop_recording()
+        deadline = time.monotonic() + DRAIN_TIMEOUT
+        while time.monotonic() < deadline and not recorder.drained:
             executor.spin_once(timeout_sec=0.05)
-            now = time.monotonic()
-            if recorder.message_count != written:
-                quiet_since, written = now, recorder.message_count
     finally:
         recorder.close_bag()
     recorder.get_logger().info(f"wrote {recorder.message_count} messages to {recorder.bag_path}")

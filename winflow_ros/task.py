@@ -13,6 +13,10 @@ import numpy as np
 from winflow_ros.validation import finite_vector
 
 EPISODE_STEPS = 50
+# Mean dense return of zero torque over the reset distribution (targets and start poses): -11.84,
+# standard error 0.15, over 1000 resets of ReacherFaultEnv (seeds 10000-10999). The level a policy
+# must beat to control the arm at all; test_task.py re-measures it.
+ZERO_TORQUE_RETURN = -11.8
 ARM_JOINTS = ("joint0", "joint1")
 OBSERVATION_SIZE = 10
 

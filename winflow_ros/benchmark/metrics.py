@@ -5,8 +5,10 @@ episodes and the point holds their mean dense return and its standard deviation.
 here are the ones docs/experiments.md states; the report and the per-run summaries both use them.
 
 Standard deviations of evaluation returns and of the final performance are population standard
-deviations (numpy's default, ddof=0), as winflow_ros.flownets.trainer.evaluate reports them; the
-across-seed bands use the sample standard deviation (ddof=1) with a Student-t quantile.
+deviations (numpy's default, ddof=0), as winflow_ros.flownets.trainer.evaluate reports them. The
+across-seed bands are percentile-bootstrap intervals of the mean over seeds: with 3 seeds a t interval
+is 4.3 standard errors wide and reaches above 0, the highest possible return; a bootstrap interval
+stays inside the range of the seeds' values.
 """
 from __future__ import annotations
 
@@ -18,14 +20,8 @@ import numpy as np
 
 FINAL_EVALUATIONS = 20  # the paper: mean and std of the last 20 evaluations
 
-# Two-sided 95% Student-t critical values t_{0.975, df}, df = 1..30 (for the across-seed bands:
-# with 3 seeds the normal 1.96 would understate the interval by a factor of two).
-_T_975 = (
-    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
-    2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
-    2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
-)
-_Z_975 = 1.960
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0  # the bands are a deterministic function of the curves
 
 
 def ci_width(std: float, n: int) -> float:
@@ -33,13 +29,6 @@ def ci_width(std: float, n: int) -> float:
     if n < 1:
         raise ValueError(f"ci_width needs n >= 1 rollouts, got {n}")
     return 2.0 * std / math.sqrt(n)
-
-
-def t_critical_975(df: int) -> float:
-    """Two-sided 95% Student-t critical value for df degrees of freedom (normal beyond 30)."""
-    if df < 1:
-        raise ValueError(f"a t interval needs df >= 1, got {df}")
-    return _T_975[df - 1] if df <= len(_T_975) else _Z_975
 
 
 @dataclass(frozen=True)
@@ -126,7 +115,7 @@ def sample_efficiency(
 
 @dataclass(frozen=True)
 class SeedBand:
-    """Across-seed mean curve with its 95% t interval; lower/upper are None for one seed."""
+    """Across-seed mean curve with its 95% bootstrap interval; lower/upper are None for one seed."""
 
     mean: np.ndarray
     lower: np.ndarray | None
@@ -135,7 +124,8 @@ class SeedBand:
 
 
 def seed_band(curves: Sequence[Sequence[float]]) -> SeedBand:
-    """Mean over seeds of equally long curves, with mean +- t_{0.975, n-1} * std / sqrt(n)."""
+    """Mean over seeds of equally long curves, with the 2.5 and 97.5 percentiles of the mean over
+    BOOTSTRAP_RESAMPLES resamples of the seeds (with replacement) at each point."""
     array = np.asarray(curves, dtype=np.float64)
     if array.ndim != 2 or array.shape[0] == 0 or array.shape[1] == 0:
         raise ValueError(f"seed_band needs a non-empty (seeds, points) array, got shape {array.shape}")
@@ -145,8 +135,10 @@ def seed_band(curves: Sequence[Sequence[float]]) -> SeedBand:
     n = array.shape[0]
     if n == 1:
         return SeedBand(mean=mean, lower=None, upper=None, n_seeds=1)
-    half = t_critical_975(n - 1) * array.std(axis=0, ddof=1) / math.sqrt(n)
-    return SeedBand(mean=mean, lower=mean - half, upper=mean + half, n_seeds=n)
+    picks = np.random.default_rng(BOOTSTRAP_SEED).integers(0, n, size=(BOOTSTRAP_RESAMPLES, n))
+    resampled_means = array[picks].mean(axis=1)                      # (resamples, points)
+    lower, upper = np.percentile(resampled_means, [2.5, 97.5], axis=0)
+    return SeedBand(mean=mean, lower=lower, upper=upper, n_seeds=n)
 
 
 def _finite_array(values: Sequence[float], name: str) -> np.ndarray:
@@ -159,8 +151,13 @@ def _finite_array(values: Sequence[float], name: str) -> np.ndarray:
 
 
 def curve_metrics(steps: Sequence[int], means: Sequence[float], settings: SampleEfficiencySettings) -> dict[str, float | int | None]:
-    """Final performance and sample efficiency of one curve, as a JSON-friendly dict."""
-    final = final_performance(means)
+    """Final performance and sample efficiency of one curve, as a JSON-friendly dict.
+
+    The final performance never counts the evaluation at step 0 (before any training of the phase);
+    final_evaluations says how many points it averages when the curve has fewer than 20 after it.
+    """
+    trained = [mean for step, mean in zip(steps, means) if step > 0]
+    final = final_performance(trained or means)
     efficiency = sample_efficiency(steps, means, settings, final_mean=final.mean)
     return {
         "final_mean": final.mean,

@@ -5,12 +5,13 @@ given sample-efficiency settings, and writes report/report.md with:
 - Table 1 (normal condition): Model | Final Performance | Sample Efficiency,
 - Table 2 (fault conditions): AD and Reduced ROM, Final Perf. / Sample Eff. each,
 - a per-run details table,
-and report/curves_<condition>.png (mean over seeds, 95% t interval over seeds shaded),
+and report/curves_<condition>.png (mean over seeds, 95% bootstrap interval over seeds shaded, the
+zero-torque and uniform-random levels of the same evaluation episodes as reference lines),
 report/ablation_normal.png (CFlowNets vs the WINFlowNets variants) and
 report/ci_width_winflownets.png (the paper's CI-width-over-time figure).
 
 Table entries are computed on the seed-averaged curve: final performance is the mean and std of its
-last 20 points, sample efficiency the metrics.sample_efficiency of that curve, in env steps (for
+last 20 points after step 0 (fewer when the curve is shorter: the table says n), sample efficiency the metrics.sample_efficiency of that curve, in env steps (for
 fault conditions: env steps since the fault switch).
 """
 from __future__ import annotations
@@ -27,7 +28,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 - the backend must be chosen first
 import numpy as np  # noqa: E402
 
+from sim_bridge.gym_env import make_env  # noqa: E402
 from winflow_ros.benchmark import metrics  # noqa: E402
+from winflow_ros.flownets.trainer import UniformRandomPolicy, ZeroTorquePolicy, evaluate  # noqa: E402
 from winflow_ros.benchmark.results import ResultStore, StoredRun, atomic_write_bytes, atomic_write_text, phase_curve  # noqa: E402
 
 METHOD_LABELS = {
@@ -117,7 +120,16 @@ def _ordered(methods: set[str]) -> list[str]:
 
 def _format_final(values: dict[str, Any], bold: bool) -> str:
     text = f"{values['final_mean']:.2f} ± {values['final_std']:.2f}"
+    if values["final_evaluations"] < metrics.FINAL_EVALUATIONS:
+        text += f" (last {values['final_evaluations']})"
     return f"**{text}**" if bold else text
+
+
+def reference_levels(eval_seed: int, eval_episodes: int, action_dim: int = 2) -> dict[str, float]:
+    """Average return of zero torque and of uniform random actions on the runs' evaluation episodes."""
+    policies = {"zero torque": ZeroTorquePolicy(action_dim), "uniform random": UniformRandomPolicy(action_dim)}
+    return {label: evaluate(make_env(seed=eval_seed), policy, eval_episodes, eval_seed)[0]
+            for label, policy in policies.items()}
 
 
 def _format_efficiency(steps: int | None, bold: bool) -> str:
@@ -224,16 +236,33 @@ def _save_figure(figure: plt.Figure, path: Path) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def plot_curves(groups: dict[tuple[str, str], CurveGroup], condition: str, methods: list[str], title: str, path: Path) -> None:
-    figure, axes = plt.subplots(figsize=(7, 4.5))
+def plot_curves(groups: dict[tuple[str, str], CurveGroup], condition: str, methods: list[str], title: str, path: Path,
+                references: dict[str, float]) -> None:
+    """Left: the whole run (warm-up included); right, the main panel: the trained part, its y-range from
+    the curves after the first tenth of the budget and the reference levels, up to 0 (the best return)."""
+    figure, (whole, trained) = plt.subplots(1, 2, figsize=(10, 4.5), gridspec_kw={"width_ratios": [1, 2.6]})
     for method in methods:
-        _plot_group(axes, groups[method, condition], METHOD_LABELS[method])
+        for axes in (whole, trained):
+            _plot_group(axes, groups[method, condition], METHOD_LABELS[method])
+    styles = {"zero torque": ("#333333", "-."), "uniform random": ("#999999", ":")}
+    for axes in (whole, trained):
+        for label, level in references.items():
+            color, style = styles[label]
+            axes.axhline(level, color=color, ls=style, lw=1.0, label=f"{label} ({level:.1f})")
+        axes.grid(alpha=0.3)
+        axes.set_xlabel(_x_label(condition))
+    lows = [references["zero torque"]]
+    for method in methods:
+        group = groups[method, condition]
+        late = group.steps >= 0.1 * group.steps.max()
+        band = group.band
+        lows.append(float(np.min((band.lower if band.lower is not None else band.mean)[late])))
+    trained.set_ylim(min(lows) - 0.5, 0.0)
     episodes = groups[methods[0], condition].summaries[0]["spec"]["eval_episodes"]
-    axes.set_xlabel(_x_label(condition))
-    axes.set_ylabel(f"average return ({episodes} deterministic episodes)")
-    axes.set_title(title, fontsize=10)
-    axes.grid(alpha=0.3)
-    axes.legend(fontsize=8)
+    whole.set_ylabel(f"average return ({episodes} deterministic episodes)")
+    whole.set_title("whole run", fontsize=9)
+    trained.set_title(title, fontsize=9)
+    trained.legend(fontsize=7, loc="lower right")
     figure.tight_layout()
     _save_figure(figure, path)
 
@@ -264,8 +293,9 @@ def write_report(out_dir: str | Path, settings: metrics.SampleEfficiencySettings
     sections = [
         "# Benchmark report",
         f"Runs: {sum(len(group.seeds) for group in groups.values())} completed runs in `{store.runs_dir}`.",
-        "Final performance: mean ± std of the last 20 evaluations of the seed-averaged curve "
-        "(each evaluation: average dense return of 10 deterministic episodes on fixed seeds). "
+        "Final performance: mean ± std of the last 20 evaluations of the seed-averaged curve, never the one "
+        "at step 0 before training ('(last n)' where fewer exist; each evaluation: average dense return of "
+        "10 deterministic episodes on fixed seeds). "
         f"Sample efficiency (env steps; fault conditions: since the fault switch): first evaluation after which "
         f"every {settings.window}-evaluation window mean stays within max({settings.rel_tolerance:g}·|final|, "
         f"{settings.abs_tolerance:g}) of the final performance; 'not stabilised' if the last window is outside. "
@@ -278,16 +308,20 @@ def write_report(out_dir: str | Path, settings: metrics.SampleEfficiencySettings
     if faults:
         sections += ["## Table 2: faulty environments", faults]
     sections.append("## Learning curves")
+    spec = next(iter(groups.values())).summaries[0]["spec"]
+    references = reference_levels(spec["eval_seed"], spec["eval_episodes"])
     for condition, label in CONDITION_LABELS.items():
         methods = _ordered({method for method, cond in groups if cond == condition})
         if not methods:
             continue
         name = f"curves_{condition}.png"
-        plot_curves(groups, condition, methods, f"{label}: mean over seeds; shaded: 95% t-interval over seeds (1 seed: its eval CI)", report_dir / name)
+        plot_curves(groups, condition, methods, f"{label}: mean over seeds; shaded: 95% bootstrap interval over "
+                    "seeds (1 seed: its eval CI)", report_dir / name, references)
         sections.append(f"![{label}]({name})")
     ablation = [method for method in ABLATION_METHODS if (method, "normal") in groups]
     if len(ablation) >= 2:
-        plot_curves(groups, "normal", ablation, "Ablation (normal): CFlowNets and WINFlowNets variants; shaded: 95% CI over seeds", report_dir / "ablation_normal.png")
+        plot_curves(groups, "normal", ablation, "Ablation (normal): CFlowNets and WINFlowNets variants; shaded: 95% "
+                    "bootstrap interval over seeds", report_dir / "ablation_normal.png", references)
         sections += ["## Ablation", "![ablation](ablation_normal.png)"]
     if any(method == "winflownets" for method, _ in groups):
         plot_ci_width(groups, report_dir / "ci_width_winflownets.png")

@@ -20,6 +20,7 @@ re-seeded from (seed, step) in both cases too.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import enum
 import inspect
@@ -49,6 +50,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sim_bridge.gym_env import ReacherFaultEnv, make_env
 from sim_bridge.physics import ReacherPhysics
 from winflow_ros import task
+from winflow_ros.analysis import SAMPLED_EPISODES
 from winflow_ros.benchmark import metrics
 from winflow_ros.benchmark.results import atomic_write_text, commit_file
 from winflow_ros.flownets import VARIANTS, CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig
@@ -125,6 +127,12 @@ class RunSpec:
                     f"flownets_config has variant={config.variant!r}, seed={config.seed}; "
                     f"the run is {self.method!r} with seed {self.seed}"
                 )
+            if config.variant in ("winflownets", "winflownets_v2") and config.warmup_steps >= self.normal_steps:
+                raise ValueError(
+                    f"{self.method}'s warm-up ({config.warmup_steps} env steps of uniform actions) does not end "
+                    f"before the normal phase's {self.normal_steps} steps, so F would never act or be measured; "
+                    "give more --steps or a shorter warm-up (--flownets-set warmup_steps=N)"
+                )
 
     @property
     def run_id(self) -> str:
@@ -187,6 +195,8 @@ class _FlowNetsLearner:
         self._spec = spec
         self._env = train_env
         self.agent = agent or WINFlowNetsAgent(WINFlowNetsConfig.from_dict(spec.flownets_config), STATE_DIM, ACTION_DIM)
+        # Training returns (actions sampled from F) of this session's last episodes: the sampled return.
+        self._sampled_returns: collections.deque[float] = collections.deque(maxlen=SAMPLED_EPISODES)
 
     @property
     def env_steps(self) -> int:
@@ -209,7 +219,9 @@ class _FlowNetsLearner:
         reset_seed: int | None = derived_seed(self._spec.seed, agent.env_steps)
         next_boundary = agent.env_steps + eval_every
         while agent.env_steps < phase.end:
-            trainer.run_episode(self._env, agent, training=True, seed=reset_seed)
+            result = trainer.run_episode(self._env, agent, training=True, seed=reset_seed)
+            if result.phase == "dual":
+                self._sampled_returns.append(result.episode_return)
             reset_seed = None
             if agent.env_steps >= next_boundary:
                 on_boundary(agent.env_steps)
@@ -232,7 +244,11 @@ class _FlowNetsLearner:
         return self.agent.config.to_dict()
 
     def extra_counters(self) -> dict[str, Any]:
-        return {"pretrain_env_steps": self.agent.pretrain_env_steps, "final_phase": self.agent.phase}
+        """Also the sampled return: mean dense return of the last SAMPLED_EPISODES dual-phase training
+        episodes (after a resume: of the last session; null when it had none)."""
+        returns = list(self._sampled_returns)
+        return {"pretrain_env_steps": self.agent.pretrain_env_steps, "final_phase": self.agent.phase,
+                "sampled_return": float(np.mean(returns)) if returns else None, "sampled_episodes": len(returns)}
 
 
 def sb3_default_buffer_size(algorithm: type[BaseAlgorithm]) -> int:

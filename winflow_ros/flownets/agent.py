@@ -35,7 +35,7 @@ from winflow_ros.flownets.config import RUNTIME_FIELDS, WINFlowNetsConfig
 from winflow_ros.flownets.losses import (
     FlowBatch, flow_matching_loss, flow_reward, retrieval_loss, soft_flow_matching_loss,
 )
-from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork
+from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork, matmul_precision
 from winflow_ros.validation import finite_vector
 
 PHASES = ("pretrain", "warmup", "dual")
@@ -109,14 +109,16 @@ class FlowActor:
         flow = copy.deepcopy(agent.flow)
         flow.requires_grad_(False)
         self._flow, self._uniform, self._scale = flow, agent.acts_uniformly, log_flow_scale(agent.config)
+        self._precision = agent.config.matmul_precision
 
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
         """As WINFlowNetsAgent.act, with the network of the last sync_from."""
         flow, uniform, scale = self._flow, self._uniform, self._scale
         state = finite_vector("obs", obs, flow.state_in.in_features, np.float32)
-        return select_action(
-            flow, state, self._action_dim, self._candidates, scale, uniform, deterministic, self._generator
-        )
+        with matmul_precision(self._precision):
+            return select_action(
+                flow, state, self._action_dim, self._candidates, scale, uniform, deterministic, self._generator
+            )
 
 
 class WINFlowNetsAgent:
@@ -240,10 +242,11 @@ class WINFlowNetsAgent:
         state = finite_vector("obs", obs, self.state_dim, np.float32)
         generator = self._eval_rng if deterministic else self._act_rng
         config = self.config
-        return select_action(
-            self.flow, state, self.action_dim, config.candidate_actions, log_flow_scale(config),
-            self.acts_uniformly, deterministic, generator,
-        )
+        with matmul_precision(config.matmul_precision):
+            return select_action(
+                self.flow, state, self.action_dim, config.candidate_actions, log_flow_scale(config),
+                self.acts_uniformly, deterministic, generator,
+            )
 
     def make_actor(self) -> FlowActor:
         """An independent actor (own copy of F, own seeded generator); refresh it with actor.sync_from(agent)."""
@@ -336,15 +339,18 @@ class WINFlowNetsAgent:
         if updates == 0 or self._retrieval_buffer.size == 0:
             return None
         total = 0.0
-        for _ in range(updates):
-            obs, action, next_obs = self._retrieval_buffer.sample_transitions(
-                self.config.retrieval_batch_size, self._replay_rng
-            )
-            loss = retrieval_loss(self.retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs))
-            self.retrieval_optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.retrieval_optimizer.step()
-            total += float(loss.detach())
+        with matmul_precision(self.config.matmul_precision):
+            for _ in range(updates):
+                obs, action, next_obs = self._retrieval_buffer.sample_transitions(
+                    self.config.retrieval_batch_size, self._replay_rng
+                )
+                loss = retrieval_loss(
+                    self.retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs)
+                )
+                self.retrieval_optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.retrieval_optimizer.step()
+                total += float(loss.detach())
         self.retrieval_updates += updates
         return total / updates
 
@@ -362,6 +368,7 @@ class WINFlowNetsAgent:
             return soft_flow_matching_loss(
                 self.flow, self.target_flow, self.retrieval, batch, config.flow_beta, config.discount,
                 config.control_cost, config.flow_actions, config.outflow_actions, self._act_rng, config.inflow_edges,
+                config.outflow_local_actions, config.outflow_local_width,
             )
         reward = flow_reward(
             config.flow_reward, batch.reward, batch.distance, batch.terminal,
@@ -380,16 +387,17 @@ class WINFlowNetsAgent:
         polyak = self.config.flow_reward == "exp_return"
         rate = self.config.target_update_rate
         total = 0.0
-        for _ in range(updates):
-            loss = self._flow_loss(self._sample_flow_batch())
-            self.flow_optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.flow_optimizer.step()
-            if polyak:
-                with torch.no_grad():
-                    for target, online in zip(self.target_flow.parameters(), self.flow.parameters()):
-                        target.lerp_(online, rate)
-            total += float(loss.detach())
+        with matmul_precision(self.config.matmul_precision):
+            for _ in range(updates):
+                loss = self._flow_loss(self._sample_flow_batch())
+                self.flow_optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.flow_optimizer.step()
+                if polyak:
+                    with torch.no_grad():
+                        for target, online in zip(self.target_flow.parameters(), self.flow.parameters()):
+                            target.lerp_(online, rate)
+                total += float(loss.detach())
         self.flow_updates += updates
         return total / updates
 

@@ -14,13 +14,15 @@ from typing import Any
 
 import yaml
 
+from winflow_ros.flownets.networks import MATMUL_PRECISIONS
+
 # Fields the agent reads at every update or action, so a running agent may take a new value
 # (WINFlowNetsAgent.config = ...). The others shape networks, optimisers, buffers, seeds or phases.
 RUNTIME_FIELDS = frozenset({
     "flow_reward", "reward_temperature", "sparse_reward_min", "flow_reward_scale", "flow_eps", "flow_actions",
     "flow_batch_episodes", "flow_updates_per_episode", "retrieval_batch_size", "retrieval_updates_per_episode",
     "flow_beta", "discount", "target_update_rate", "control_cost", "flow_batch", "flow_batch_size", "inflow_edges",
-    "outflow_actions",
+    "outflow_actions", "outflow_local_actions", "outflow_local_width", "matmul_precision",
 })
 VARIANTS = ("winflownets", "cflownets", "winflownets_v1", "winflownets_v2")
 FLOW_REWARDS = ("exp_return", "sparse_terminal", "exp_dense")
@@ -106,14 +108,17 @@ class WINFlowNetsConfig:
 
     # Sampling.
     candidate_actions: int = _int(1000, 1, 1_000_000)   # M: candidates per action selection
-    flow_actions: int = _int(8, 1, 100_000)            # K: uniform actions per state in the loss (exp_return: parents)
-    outflow_actions: int = _int(8, 1, 100_000)          # exp_return: uniform child actions of the outflow
+    flow_actions: int = _int(4, 1, 100_000)            # K: uniform actions per state in the loss (exp_return: parents)
+    outflow_actions: int = _int(32, 1, 100_000)          # exp_return: uniform child actions of the outflow
+    outflow_local_actions: int = _int(0, 0, 100_000)    # exp_return: child actions near a_{t+1} (importance sampled)
+    outflow_local_width: float = _positive(0.2, 2.0)    # exp_return: half-width of the box around a_{t+1}
 
     # Networks (ReLU MLPs).
     flow_hidden: int = _int(128, 1, 65_536)
     flow_layers: int = _int(2, 1, 16)
     retrieval_hidden: int = _int(128, 1, 65_536)
     retrieval_layers: int = _int(3, 1, 16)
+    matmul_precision: str = _field("bf16", _Rule(str, choices=MATMUL_PRECISIONS))  # networks.matmul_precision
 
     # Optimisation (Adam).
     flow_lr: float = _positive(1e-3, 1.0)

@@ -119,6 +119,43 @@ def log_mean_exp(values: torch.Tensor, dim: int = -1) -> torch.Tensor:
     return torch.logsumexp(values, dim=dim) - math.log(values.shape[dim])
 
 
+def local_soft_value(
+    target_flow: FlowNetwork,
+    next_obs: torch.Tensor,
+    uniform_actions: torch.Tensor,
+    next_action: torch.Tensor,
+    has_next: torch.Tensor,
+    beta: float,
+    local_actions: int,
+    width: float,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """(1/beta) log E_{a' ~ U[-1,1]^A} exp(beta f_target(s', a')), importance sampled (B, L).
+
+    At a large beta the integrand is a narrow peak near the best action, which a few uniform samples
+    rarely hit, so their log-mean-exp is biased low and noisy. Beside the uniform samples this draws
+    local_actions uniformly in the box of half-width `width` around the observed a_{t+1} (clipped to
+    [-1, 1]^A; rows with no next action get none) and combines both with the balance heuristic (Veach,
+    1997): weight u / (n_u u + n_l q(a)) for the uniform density u and the box density q. That is
+    unbiased for the integral with any box, and exact in the limit of many samples.
+    """
+    size, length, action_dim = next_action.shape
+    low = torch.clamp(next_action - width, min=-1.0)
+    high = torch.clamp(next_action + width, max=1.0)
+    offsets = torch.rand((size, length, local_actions, action_dim), generator=generator)
+    local = low.unsqueeze(2) + (high - low).unsqueeze(2) * offsets
+    actions = torch.cat([uniform_actions, local], dim=2)                                    # (B, L, n_u + n_l, A)
+    inside = ((actions >= low.unsqueeze(2)) & (actions <= high.unsqueeze(2))).all(-1)
+    local_count = local_actions * has_next.to(actions.dtype)                                 # (B, L)
+    log_uniform = -action_dim * math.log(2.0)
+    box_density = torch.exp(-torch.log(high - low).sum(-1))                                  # (B, L)
+    mixture = uniform_actions.shape[2] * math.exp(log_uniform) + (local_count * box_density).unsqueeze(-1) * inside
+    log_weights = log_uniform - torch.log(mixture)
+    is_local = torch.arange(actions.shape[2]) >= uniform_actions.shape[2]
+    log_weights = torch.where(is_local & ~has_next.unsqueeze(-1), torch.full_like(log_weights, -math.inf), log_weights)
+    return torch.logsumexp(beta * target_flow(next_obs.unsqueeze(2), actions) + log_weights, dim=-1) / beta
+
+
 def soft_flow_matching_loss(
     flow: FlowNetwork,
     target_flow: FlowNetwork,
@@ -131,6 +168,8 @@ def soft_flow_matching_loss(
     outflow_actions: int,
     generator: torch.Generator,
     inflow_edges: str = "retrieved",
+    local_actions: int = 0,
+    local_width: float = 0.2,
 ) -> torch.Tensor:
     """Flow matching for the trajectory reward R(tau) = exp(beta * discounted return), in reward units.
 
@@ -158,17 +197,23 @@ def soft_flow_matching_loss(
     child_actions = torch.rand((size, length, outflow_actions, action_dim), generator=generator) * 2.0 - 1.0
     has_next = ~batch.terminal & batch.mask
     with torch.no_grad():
-        child_values = beta * target_flow(next_obs.unsqueeze(2), child_actions)               # (B, L, K)
-        observed_child = beta * target_flow(next_obs, batch.next_action)                      # (B, L)
-        # The observed next action is a child edge only where the episode goes on.
-        observed_child = torch.where(has_next, observed_child, torch.full_like(observed_child, -math.inf))
-        edges = torch.cat([observed_child.unsqueeze(-1), child_values], dim=-1)
-        counts = outflow_actions + has_next.to(child_values.dtype)
-        outflow = (torch.logsumexp(edges, dim=-1) - torch.log(counts)) / beta
-        if discount < 1.0:
-            outflow = discount * outflow
+        if local_actions:
+            soft_value = local_soft_value(
+                target_flow, next_obs, child_actions, batch.next_action, has_next, beta, local_actions, local_width,
+                generator,
+            )
         else:
-            outflow = torch.where(batch.terminal, torch.zeros_like(outflow), outflow)
+            child_values = beta * target_flow(next_obs.unsqueeze(2), child_actions)           # (B, L, K)
+            observed_child = beta * target_flow(next_obs, batch.next_action)                  # (B, L)
+            # The observed next action is a child edge only where the episode goes on.
+            observed_child = torch.where(has_next, observed_child, torch.full_like(observed_child, -math.inf))
+            edges = torch.cat([observed_child.unsqueeze(-1), child_values], dim=-1)
+            counts = outflow_actions + has_next.to(child_values.dtype)
+            soft_value = (torch.logsumexp(edges, dim=-1) - torch.log(counts)) / beta
+        if discount < 1.0:
+            outflow = discount * soft_value
+        else:
+            outflow = torch.where(batch.terminal, torch.zeros_like(soft_value), soft_value)
     if inflow_edges == "observed":
         return trajectory_loss(flow(obs, action) - batch.reward, outflow, batch.mask)
     with torch.no_grad():

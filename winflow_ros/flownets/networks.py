@@ -7,8 +7,31 @@ the arithmetic is that of one Linear over the concatenation, without building th
 """
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 from torch import nn
+
+MATMUL_PRECISIONS = ("bf16", "ieee")
+
+
+@contextmanager
+def matmul_precision(precision: str) -> Iterator[None]:
+    """float32 matrix products inside the block at `precision` (oneDNN, PyTorch's CPU backend).
+
+    "bf16" rounds the factors to bfloat16 and accumulates in float32 (relative error about 2.5e-3),
+    2-2.5x faster on CPUs with AMX or AVX512-BF16, where the networks' matrix products are most of a
+    training step; "ieee" is full float32. The setting is process-wide, so it is set only around the
+    agent's own work and restored after.
+    """
+    settings = torch.backends.mkldnn.matmul
+    previous = settings.fp32_precision
+    settings.fp32_precision = precision
+    try:
+        yield
+    finally:
+        settings.fp32_precision = previous
 
 
 class _PairMLP(nn.Module):

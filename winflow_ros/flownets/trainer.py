@@ -20,6 +20,26 @@ class Policy(Protocol):
     def act(self, obs: np.ndarray, deterministic: bool = ...) -> np.ndarray: ...
 
 
+class ZeroTorquePolicy:
+    """Sends no torque: the level a policy must beat to control the arm at all."""
+
+    def __init__(self, action_dim: int) -> None:
+        self._action = np.zeros(action_dim, np.float32)
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        return self._action.copy()
+
+
+class UniformRandomPolicy:
+    """Uniform actions in [-1, 1]^A from its own seeded generator: the untrained (warm-up) level."""
+
+    def __init__(self, action_dim: int, seed: int = 0) -> None:
+        self._action_dim, self._rng = action_dim, np.random.default_rng(seed)
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        return self._rng.uniform(-1, 1, self._action_dim).astype(np.float32)
+
+
 @dataclass(frozen=True)
 class EpisodeResult:
     """One episode: its dense return, length, final distance, phase it ran in and the losses of its updates."""
