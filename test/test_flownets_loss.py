@@ -11,6 +11,7 @@ from winflow_ros.flownets.losses import (
     FlowBatch,
     flow_matching_loss,
     flow_reward,
+    local_soft_value,
     log_inflow,
     log_outflow,
     retrieval_loss,
@@ -206,3 +207,38 @@ def test_soft_flow_matching_loss_trains_f_only():
     assert torch.isfinite(loss) and loss.item() > 100.0
     assert all(torch.isfinite(p.grad).all() for p in flow.parameters())
     assert all(p.grad is None for p in retrieval.parameters()) and all(p.grad is None for p in target.parameters())
+
+
+class _Peak(torch.nn.Module):
+    """f(s, a) = -|a - centre|^2 for every state: exp(beta f) is a narrow peak with a known integral."""
+
+    def __init__(self, centre: float) -> None:
+        super().__init__()
+        self.centre = centre
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return -((action - self.centre) ** 2).sum(-1) + 0.0 * state.sum(-1)
+
+
+def test_local_soft_value_is_an_unbiased_estimate_of_the_uniform_integral():
+    beta, centre = 100.0, 0.3
+    flow = _Peak(centre)
+    # (1/4) x integral over [-1, 1]^2 of exp(-beta |a - c|^2) = (pi / beta) / 4 (the peak lies well inside).
+    exact = (math.pi / beta) / 4
+    generator = torch.Generator().manual_seed(0)
+    draws = 4000
+    states = torch.zeros(draws, 1, 3)
+    uniform = torch.rand((draws, 1, 8, 2), generator=generator) * 2 - 1
+    near = torch.full((draws, 1, 2), centre + 0.05)  # the observed a_{t+1}: near the peak, not on it
+    has_next = torch.ones(draws, 1, dtype=torch.bool)
+    values = local_soft_value(flow, states, uniform, near, has_next, beta, 8, 0.2, generator)
+    estimate = float(torch.exp(beta * values).mean())
+    assert estimate == pytest.approx(exact, rel=0.05)
+    # The plain 8-sample uniform estimate is unbiased too, but far noisier: the peak is rarely hit.
+    plain = torch.exp(beta * flow(states.unsqueeze(2), uniform)).mean(-1).squeeze(1)
+    assert float(plain.std()) > 5 * float(torch.exp(beta * values).std())
+    # A row with no next action has no local samples: its value is the uniform samples' log-mean-exp.
+    no_next = local_soft_value(flow, states[:5], uniform[:5], near[:5], torch.zeros(5, 1, dtype=torch.bool), beta, 8,
+                               0.2, generator)
+    expected = (torch.logsumexp(beta * flow(states[:5].unsqueeze(2), uniform[:5]), -1) - math.log(8)) / beta
+    torch.testing.assert_close(no_next, expected)

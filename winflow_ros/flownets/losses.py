@@ -185,7 +185,8 @@ def soft_flow_matching_loss(
     equation with a uniform reference measure (Tiapkin et al., 2024). The outflow comes from a slowly
     updated copy of F (target_flow) without gradient; with discount < 1 it is bootstrapped through
     the time limit (the 50-step end is a truncation, not a terminal state; Pardo et al., 2018), with
-    discount 1 the last state's outflow is 0. Loss: the squared difference, summed over a batch row's
+    discount 1 the last state's outflow is 0. With local_actions > 0 the child edges are instead the
+    uniform ones plus local_actions drawn near a_{t+1}, importance-sampled (local_soft_value). Loss: the squared difference, summed over a batch row's
     steps and averaged over rows (trajectory_loss).
     inflow_edges (ablations): "retrieved" as above; "observed": the observed parent edge only (no G;
     soft Q-learning); "per_edge": every parent edge matched to the outflow on its own (G as a model
