@@ -40,7 +40,8 @@ def generate_launch_description() -> LaunchDescription:
                               description="winflownets | cflownets | winflownets_v1 | winflownets_v2"),
         DeclareLaunchArgument("bag", default_value="", description="bag directory; empty: ./winflow_bag_<time>"),
         DeclareLaunchArgument("storage", default_value="mcap", description="mcap | sqlite3"),
-        DeclareLaunchArgument("checkpoint_dir", default_value="", description="policy checkpoints; empty: none"),
+        DeclareLaunchArgument("checkpoint_dir", default_value="",
+                              description="policy checkpoints, resumed from at start; empty: $ROS_HOME/winflow_policy"),
         recorder,
         # The recorder comes first so that it hears the first messages of every other node.
         RegisterEventHandler(OnProcessStart(target_action=recorder, on_start=nodes)),

@@ -62,8 +62,13 @@ def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
     report = (out / "report.md").read_text()
     assert "| warmup | 0 - 500 |" in report and "| dual | 500 - 1500 |" in report
     row = next(line for line in report.splitlines() if line.startswith("| 1 | actuator_damage"))
-    switch_step = int(row.split("|")[3])
-    assert STEPS // 2 <= switch_step <= STEPS // 2 + 100  # switched after the episode that reached 750
+    # One fault step everywhere: the console's switch, the report, summary.json (the episode that reached 750).
+    assert "fault 'actuator_damage' switched on at 750 env steps" in result.stdout
+    assert int(row.split("|")[3]) == 750 and json.loads((out / "summary.json").read_text())["fault_step"] == 750
+    assert "[main_job] fault actuator_damage at 750 steps" in result.stdout
+    assert "[ERROR]" not in (out / "logs" / "fault_injector.log").read_text()  # it waited for the sim
+    run_json = (out / "run.json").read_text()
+    assert str(REPO_ROOT) + os.sep not in run_json  # repository paths are relative
     assert "- episodes: 30, env steps: 1500, evaluation episodes: 2" in report
     assert "Mean return of the last 2 evaluation episodes" in report
     assert "python -m winflow_ros.main_job --steps 1500" in report
