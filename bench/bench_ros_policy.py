@@ -104,8 +104,9 @@ def ros_run(probe: Probe, env: dict[str, str], logs: Path, mode: str, policy: di
         Child("sim", node_command("sim_bridge.sim_node", CONFIG / "sim.yaml", {"mode": mode}),
               logs / f"sim_{mode}.log"),
         # No greedy evaluation episodes: every measured episode is one the offline trainer also runs.
+        # A new agent every time, whatever checkpoint the default checkpoint_dir holds.
         Child("policy", node_command("winflow_ros.policy_node", CONFIG / "policy.yaml",
-                                     {"mode": mode, "eval_every_episodes": 0, **policy}),
+                                     {"mode": mode, "eval_every_episodes": 0, "resume": False, **policy}),
               logs / f"policy_{mode}.log"),
     ]
     for child in children:

@@ -16,6 +16,7 @@ from launch.actions import DeclareLaunchArgument, RegisterEventHandler
 from launch.event_handlers import OnProcessStart
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+from launch_ros.parameter_descriptions import ParameterValue
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -32,7 +33,8 @@ def generate_launch_description() -> LaunchDescription:
         Node(package="winflow_ros", executable="policy_node", name="winflow_policy", output="screen",
              parameters=[os.path.join(config, "policy.yaml"),
                          {"mode": mode, "variant": LaunchConfiguration("variant"),
-                          "checkpoint_dir": LaunchConfiguration("checkpoint_dir")}]),
+                          "checkpoint_dir": LaunchConfiguration("checkpoint_dir"),
+                          "resume": ParameterValue(LaunchConfiguration("resume"), value_type=bool)}]),
     ]
     return LaunchDescription([
         DeclareLaunchArgument("mode", default_value="lockstep", description="lockstep | realtime (sim and policy)"),
@@ -42,6 +44,8 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("storage", default_value="mcap", description="mcap | sqlite3"),
         DeclareLaunchArgument("checkpoint_dir", default_value="",
                               description="policy checkpoints, resumed from at start; empty: $ROS_HOME/winflow_policy"),
+        DeclareLaunchArgument("resume", default_value="true",
+                              description="true: the policy continues from the checkpoint in checkpoint_dir; false: a new agent"),
         recorder,
         # The recorder comes first so that it hears the first messages of every other node.
         RegisterEventHandler(OnProcessStart(target_action=recorder, on_start=nodes)),

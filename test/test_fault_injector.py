@@ -219,8 +219,8 @@ def test_without_its_sim_the_injector_waits_and_publishes_nothing(graph, logs):
         orphan_events = FaultEvents(driver.node, "orphan/fault_events")
         [result] = driver.set_parameters("orphan_injector", {"fault": "actuator_damage"})
         assert result.successful  # the wanted fault is taken, and applied once the sim appears
-        wait_until(lambda: "waiting for the sim (no_such_sim/set_parameters_atomically and /clock) to apply fault "
-                           "'none'" in log.read_text(), 20, driver.spin, what="the injector's waiting line")
+        wait_until(lambda: "waiting for the sim (no_such_sim/set_parameters_atomically and /clock) to apply fault"
+                           in log.read_text(), 20, driver.spin, what="the injector's waiting line")
         driver.spin_for(3.0)
         assert orphan_events.events == []
     assert "[ERROR]" not in log.read_text()  # a sim that is not there yet is waited for, not a failure

@@ -61,8 +61,11 @@ def test_a_non_empty_out_folder_is_refused(tmp_path: Path, capsys) -> None:
 
 
 def test_run_json_paths_are_relative_to_the_repository() -> None:
-    command = f"{REPO_ROOT}/.venv/bin/python -m winflow_ros.main_job --params-file {REPO_ROOT}/config/sim.yaml /tmp/x"
-    assert repository_relative(command) == ".venv/bin/python -m winflow_ros.main_job --params-file config/sim.yaml /tmp/x"
+    command = [f"{REPO_ROOT}/.venv/bin/python", "-m", "winflow_ros.main_job", "--params-file",
+               f"{REPO_ROOT}/config/sim.yaml", "-p", f"output:={REPO_ROOT}/runs/a/bag", "/tmp/x", f"/tmp{REPO_ROOT}/y"]
+    assert repository_relative(command) == (".venv/bin/python -m winflow_ros.main_job --params-file config/sim.yaml "
+                                            f"-p output:=runs/a/bag /tmp/x /tmp{REPO_ROOT}/y")
+    assert repository_relative([str(REPO_ROOT)]) == "."
 
 
 def test_progress_rate_is_the_current_phases_own() -> None:

@@ -165,6 +165,8 @@ def test_restarts_and_act_only_episodes(tmp_path: Path) -> None:
         add(50 * i, -40.0 if i <= 10 else -12.0, "warmup" if i <= 10 else "dual")
     for i in range(31, 41):                # killed at 2000, resumed from its checkpoint at 1500
         add(50 * i, -8.0, "dual")
+    for i in range(40, 41):                # killed at 2000 again, resumed from its checkpoint at 1950
+        add(50 * i, -8.0, "dual")
     for _ in range(5):                     # training off: counters frozen at 2000
         add(2000, -5.0, "dual", training=False)
     for i in range(1, 11):                 # restarted without its checkpoint: a fresh agent
@@ -173,21 +175,22 @@ def test_restarts_and_act_only_episodes(tmp_path: Path) -> None:
                                             tmp_path / "report", final_episodes=20)
     run = analysis.read_bag(tmp_path / "bag")
     steps = [e.env_steps for e in run.training_episodes]
-    assert steps == sorted(steps) and steps[-1] == 3000 and len(steps) == 60
-    assert [(r.env_steps, r.from_agent_steps, r.to_agent_steps) for r in run.restarts] == [(2000, 2000, 1500),
-                                                                                         (2500, 2000, 0)]
-    assert [e.env_steps for e in run.act_only_episodes] == [2500] * 5
-    assert summary.phases == [("warmup", 0, 500), ("dual", 500, 2500), ("warmup", 2500, 3000)]
+    assert steps == sorted(steps) and steps[-1] == 3050 and len(steps) == 61
+    # The second restart repeats the counter (2000 again): a training episode never does, so it is one.
+    assert [(r.env_steps, r.from_agent_steps, r.to_agent_steps) for r in run.restarts] == [
+        (2000, 2000, 1500), (2500, 2000, 1950), (2550, 2000, 0)]
+    assert [e.env_steps for e in run.act_only_episodes] == [2550] * 5
+    assert summary.phases == [("warmup", 0, 500), ("dual", 500, 2550), ("warmup", 2550, 3050)]
     # Final performance of the learned policy: dual-phase training episodes (the act-only ones are not in it).
-    assert (summary.final_mean, summary.final_count) == (pytest.approx((10 * -12.0 + 10 * -8.0) / 20), 20)
+    assert (summary.final_mean, summary.final_count) == (pytest.approx((9 * -12.0 + 11 * -8.0) / 20), 20)
     text = report.read_text()
     assert "act-only episodes (training off: argmax of F, nothing stored, not in any figure below): 5, " \
            "mean return -5.00" in text
     assert "policy restart at env step 2000: its counters went back from 2000 to 1500 env steps (resumed" in text
-    assert "policy restart at env step 2500: its counters went back from 2000 to 0 env steps (a fresh agent)" in text
-    assert "| warmup | 2500 - 3000 |" in text
+    assert "policy restart at env step 2550: its counters went back from 2000 to 0 env steps (a fresh agent)" in text
+    assert "| warmup | 2550 - 3050 |" in text
     record = json.loads((tmp_path / "report" / "summary.json").read_text())
-    assert (record["act_only_episodes"], record["restarts"], record["steps"]) == (5, 2, 3000)
+    assert (record["act_only_episodes"], record["restarts"], record["steps"]) == (5, 3, 3050)
     assert png.read_bytes().startswith(PNG_MAGIC)
 
 

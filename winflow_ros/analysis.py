@@ -216,16 +216,23 @@ def monotone_steps(episodes: list[Episode]) -> tuple[list[Episode], list[Restart
     """
     placed: list[Episode] = []
     restarts: list[Restart] = []
-    offset, last_counter = 0, None
+    offset, last_counter, last_training_counter = 0, None, None
     for episode in episodes:
         counter = episode.env_steps
-        if last_counter is not None and counter < last_counter:
-            own_steps = task.EPISODE_STEPS if episode.training and not episode.evaluation else 0
+        trains = episode.training and not episode.evaluation
+        # A training episode always adds steps: one that does not (a kill right after the checkpoint's
+        # next episode) is the restarted agent's first.
+        went_back = last_counter is not None and counter < last_counter
+        repeated = trains and last_training_counter is not None and counter <= last_training_counter
+        if went_back or repeated:
+            own_steps = task.EPISODE_STEPS if trains else 0
             start = placed[-1].env_steps
             offset = start - (counter - own_steps)
             restarts.append(Restart(time=episode.time, env_steps=start, from_agent_steps=last_counter,
                                     to_agent_steps=counter - own_steps))
         last_counter = counter
+        if trains:
+            last_training_counter = counter
         placed.append(dataclasses.replace(episode, env_steps=counter + offset, agent_env_steps=counter))
     return placed, restarts
 

@@ -190,7 +190,9 @@ class FaultInjectorNode(Node):
                                     f"fault {spec.name!r} not applied, retrying")
         if any(_same_switch(self._desired, spec) for spec in (self._applied, self._refused)):
             return
-        if not self._client.service_is_ready() or self._sim_time is None:
+        if not self._client.service_is_ready():
+            self._sim_time = None  # a sim that comes back starts its clock anew: wait for its /clock
+        if self._sim_time is None:
             # Not a failure: the sim is starting (or restarting). The fault is applied, with its sim time,
             # once its parameter service and /clock are there.
             now = time.monotonic()

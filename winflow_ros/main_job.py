@@ -264,9 +264,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def repository_relative(text: str) -> str:
-    """text with every path under the repository written relative to it (run.json stays valid on another machine)."""
-    return text.replace(f"{REPO_ROOT}{os.sep}", "")
+def repository_relative(command: list[str]) -> str:
+    """The command line with every argument that is a path under the repository (also the value of a
+    `name:=path` parameter) written relative to it, so run.json holds no machine's folders."""
+    def relative(argument: str) -> str:
+        name, separator, value = argument.rpartition(":=")
+        path = Path(value)
+        if path.is_absolute() and path.is_relative_to(REPO_ROOT):
+            return f"{name}{separator}{path.relative_to(REPO_ROOT)}"
+        return argument
+    return shlex.join(relative(argument) for argument in command)
 
 
 class PhaseClock:
@@ -328,11 +335,12 @@ def run(args: argparse.Namespace) -> int:
                         logs / "policy.log"),
     }
     (out / "run.json").write_text(json.dumps({
-        "cwd": "the repository root: paths under it are relative to it",
-        "command": repository_relative(shlex.join([sys.executable, "-m", "winflow_ros.main_job", *sys.argv[1:]])),
+        # Paths under the repository are relative to it; the job's own arguments to the folder it ran in.
+        "cwd": repository_relative([os.getcwd()]),
+        "command": repository_relative([sys.executable, "-m", "winflow_ros.main_job", *sys.argv[1:]]),
         "steps": args.steps, "warmup_steps": args.warmup_steps, "fault": args.fault, "fault_at": args.fault_at,
         "fault_step": fault_step, "variant": args.variant, "seed": args.seed, "domain_id": args.domain_id,
-        "nodes": {name: repository_relative(shlex.join(child.command)) for name, child in children.items()},
+        "nodes": {name: repository_relative(child.command) for name, child in children.items()},
     }, indent=2))
     print(f"[main_job] ROS_DOMAIN_ID={args.domain_id}, output {out}; {args.steps} env steps, warm-up "
           f"{args.warmup_steps}, variant {args.variant}, "

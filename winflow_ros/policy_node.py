@@ -53,7 +53,6 @@ NODE_NAME = "winflow_policy"
 MODES = ("lockstep", "realtime")
 ACTION_SIZE = 2
 CHECKPOINT_FILE = "winflow_policy.ckpt"
-CHECKPOINT_SUBDIR = "winflow_policy"  # the default checkpoint_dir, under ROS_HOME (as ROS's own log folder)
 CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(WINFlowNetsConfig))
 PHASE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STATE_PARTS = ("joint_states", "target", "fingertip")
@@ -68,11 +67,13 @@ MAX_PENDING_STAMPS = 16  # incomplete states kept while their other parts are on
 RESEND_AFTER = 0.25  # s (wall)
 
 
-def checkpoint_directory(value: str) -> Path:
-    """The folder a checkpoint_dir value names: "" is $ROS_HOME/winflow_policy (ROS_HOME defaults to ~/.ros,
-    where ROS keeps its logs); ~ and $VARIABLES are expanded."""
+def checkpoint_directory(value: str, node_name: str) -> Path:
+    """The folder a checkpoint_dir value names. "" is $ROS_HOME/<the node's fully qualified name>
+    (ROS_HOME defaults to ~/.ros, where ROS keeps its logs): ~/.ros/winflow_policy, or
+    ~/.ros/robot1/winflow_policy for a policy in namespace /robot1, so two policies never share a
+    file. ~ and $VARIABLES are expanded."""
     if not value:
-        return Path(os.environ.get("ROS_HOME") or "~/.ros").expanduser() / CHECKPOINT_SUBDIR
+        return Path(os.environ.get("ROS_HOME") or "~/.ros").expanduser() / node_name.lstrip("/")
     return Path(os.path.expandvars(value)).expanduser()
 
 
@@ -109,6 +110,7 @@ class Episode:
     state: State
     agent_generation: int  # which agent collected it: a checkpoint load starts a new generation
     evaluation: bool = False  # deterministic actions, never stored or trained on
+    training: bool = True  # `training` at the episode's start; False: act-only (argmax, never stored)
     action: np.ndarray | None = None
     transitions: list[Transition] = field(default_factory=list)
     episode_return: float = 0.0
@@ -220,7 +222,7 @@ class PolicyNode(Node):
             description="store transitions and train; false: act only, deterministically (argmax of F)"))
         self.declare_parameter("checkpoint_dir", "", ParameterDescriptor(
             description=f"directory of {CHECKPOINT_FILE} for ~/save_checkpoint, ~/load_checkpoint, periodic "
-                        f"checkpoints and resuming; empty: $ROS_HOME/{CHECKPOINT_SUBDIR} (~/.ros/{CHECKPOINT_SUBDIR})"))
+                        "checkpoints and resuming; empty: $ROS_HOME/<namespace>/<node name> (~/.ros/winflow_policy)"))
         self.declare_parameter("resume", True, ParameterDescriptor(
             description=f"at start, continue from {CHECKPOINT_FILE} in checkpoint_dir when there is one; "
                         "false: always start a new agent", read_only=True))
@@ -410,16 +412,17 @@ class PolicyNode(Node):
                     self._staged_fresh = False
                 phase = self._staged_phase
         every_eval = self._param("eval_every_episodes")
+        training = self._param("training")
         # Warm-up and pretrain act uniformly by design: only a dual-phase policy is worth evaluating.
-        evaluation = (phase == "dual" and self._param("training") and every_eval > 0
+        evaluation = (phase == "dual" and training and every_eval > 0
                       and (self._dual_episodes + 1) % every_eval == 0)
         self._episode = Episode(phase=phase, state=state, agent_generation=self._agent_generation,
-                                evaluation=evaluation)
+                                evaluation=evaluation, training=training)
         self._act(self._episode)
         self._reset_times.append(self._last_command_at - self._reset_requested_at)
 
     def _act(self, episode: Episode) -> None:
-        deterministic = episode.evaluation or not self._param("training")
+        deterministic = episode.evaluation or not episode.training
         if self._realtime:
             action = self._actor.act(episode.state.obs, deterministic)
         else:
@@ -520,13 +523,14 @@ class PolicyNode(Node):
 
         An evaluation episode never reaches the agent (the paper evaluates apart from training): no
         observe(), no end_episode(), so the buffer, the counters and the networks stay as they were.
+        Nor does an act-only one (begun with `training` off), whatever `training` is by now.
         """
         with self._agent_lock:
             agent = self._agent
             if episode.agent_generation != self._agent_generation:
                 self._discarded_episodes += 1  # collected before a checkpoint load: not the loaded agent's
                 return
-            if episode.evaluation:
+            if episode.evaluation or not episode.training:
                 losses = {"flow_loss": None, "retrieval_loss": None, "retrieval_lr": agent.retrieval_lr}
             else:
                 for t in episode.transitions:
@@ -536,23 +540,24 @@ class PolicyNode(Node):
                 "episode": agent.episodes, "env_steps": agent.env_steps, "return": episode.episode_return,
                 "phase": episode.phase, "evaluation": episode.evaluation, "losses": losses,
                 "buffer_size": agent.buffer_size, "sim_time": episode.state.stamp * 1e-9,
-                "training": agent.training, "wall_time": time.time(),
+                "training": episode.training, "wall_time": time.time(),
             }
             if agent.phase == "pretrain" or episode.phase == "pretrain":
                 record["pretrain_env_steps"] = agent.pretrain_env_steps
-            if self._realtime and not episode.evaluation:
+            if self._realtime and not episode.evaluation and episode.training:
                 with self._actor_lock:
                     self._staged_actor.sync_from(agent)
                     self._staged_phase, self._staged_fresh = agent.phase, True
             phase = agent.phase
             every = self._param("checkpoint_every_episodes")
-            checkpoint = every > 0 and agent.training and not episode.evaluation and agent.episodes % every == 0
+            checkpoint = (every > 0 and agent.training and episode.training and not episode.evaluation
+                          and agent.episodes % every == 0)
             if checkpoint:
                 self._periodic_checkpoint(agent)
         self._finished_episodes += 1
         if episode.evaluation:
             self._last_eval_return = episode.episode_return
-        else:
+        elif episode.training:
             self._last_losses = losses
             self._recent_returns.append(episode.episode_return)
             self._return_pub.publish(Float64(data=episode.episode_return))  # training returns only
@@ -595,7 +600,7 @@ class PolicyNode(Node):
     # ---- checkpoints ------------------------------------------------------------------------
 
     def _checkpoint_path(self) -> Path:
-        return checkpoint_directory(self._param("checkpoint_dir")) / CHECKPOINT_FILE
+        return checkpoint_directory(self._param("checkpoint_dir"), self.get_fully_qualified_name()) / CHECKPOINT_FILE
 
     def _periodic_checkpoint(self, agent: WINFlowNetsAgent) -> None:
         """Write the periodic checkpoint and log it; a failed write is logged, training goes on."""

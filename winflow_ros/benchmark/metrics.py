@@ -6,9 +6,11 @@ here are the ones docs/experiments.md states; the report and the per-run summari
 
 Standard deviations of evaluation returns and of the final performance are population standard
 deviations (numpy's default, ddof=0), as winflow_ros.flownets.trainer.evaluate reports them. The
-across-seed bands are percentile-bootstrap intervals of the mean over seeds: with 3 seeds a t interval
-is 4.3 standard errors wide and reaches above 0, the highest possible return; a bootstrap interval
-stays inside the range of the seeds' values.
+across-seed bands are the 2.5-97.5 % percentiles of the bootstrapped mean over seeds: with 3 seeds a
+t interval is 4.3 standard errors wide and reached above 0, the highest possible return; the
+bootstrap band stays inside the range of the seeds' values. With 3 seeds it is nearly that range
+and covers the true mean only about 75 % of the time (2 seeds: 51 %, 10 seeds: 90 %; simulated),
+so it is labelled by its percentiles, not as a 95 % interval.
 """
 from __future__ import annotations
 
@@ -115,7 +117,7 @@ def sample_efficiency(
 
 @dataclass(frozen=True)
 class SeedBand:
-    """Across-seed mean curve with its 95% bootstrap interval; lower/upper are None for one seed."""
+    """Across-seed mean curve with its bootstrap band (2.5-97.5 % percentiles); lower/upper are None for one seed."""
 
     mean: np.ndarray
     lower: np.ndarray | None

@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 
 from sim_bridge.gym_env import make_env  # noqa: E402
 from winflow_ros.benchmark import metrics  # noqa: E402
+from winflow_ros.benchmark.runs import CONDITION_FAULTS  # noqa: E402
 from winflow_ros.flownets.trainer import UniformRandomPolicy, ZeroTorquePolicy, evaluate  # noqa: E402
 from winflow_ros.benchmark.results import ResultStore, StoredRun, atomic_write_bytes, atomic_write_text, phase_curve  # noqa: E402
 
@@ -41,6 +42,9 @@ METHOD_ORDER = tuple(METHOD_LABELS)  # the paper's row order, WINFlowNets last
 CONDITION_LABELS = {"normal": "Normal", "actuator_damage": "AD", "reduced_rom": "Reduced ROM"}
 FAULT_CONDITIONS = ("actuator_damage", "reduced_rom")
 ABLATION_METHODS = ("cflownets", "winflownets_v1", "winflownets_v2", "winflownets")
+# With 3 seeds the percentile bootstrap of the mean is nearly the seeds' range and covers the true
+# mean about 75 % of the time (simulated), so the label does not call it a 95 % interval.
+BAND_LABEL = "2.5-97.5 % bootstrap percentiles of the seed mean (1 seed: its eval CI)"
 
 
 class ReportError(RuntimeError):
@@ -125,10 +129,12 @@ def _format_final(values: dict[str, Any], bold: bool) -> str:
     return f"**{text}**" if bold else text
 
 
-def reference_levels(eval_seed: int, eval_episodes: int, action_dim: int = 2) -> dict[str, float]:
-    """Average return of zero torque and of uniform random actions on the runs' evaluation episodes."""
+def reference_levels(condition: str, eval_seed: int, eval_episodes: int, action_dim: int = 2) -> dict[str, float]:
+    """Average return of zero torque and of uniform random actions on the evaluation episodes of a
+    condition's measured phase (under its fault for a fault condition)."""
     policies = {"zero torque": ZeroTorquePolicy(action_dim), "uniform random": UniformRandomPolicy(action_dim)}
-    return {label: evaluate(make_env(seed=eval_seed), policy, eval_episodes, eval_seed)[0]
+    fault = CONDITION_FAULTS[condition]
+    return {label: evaluate(make_env(fault=fault, seed=eval_seed), policy, eval_episodes, eval_seed)[0]
             for label, policy in policies.items()}
 
 
@@ -239,7 +245,8 @@ def _save_figure(figure: plt.Figure, path: Path) -> None:
 def plot_curves(groups: dict[tuple[str, str], CurveGroup], condition: str, methods: list[str], title: str, path: Path,
                 references: dict[str, float]) -> None:
     """Left: the whole run (warm-up included); right, the main panel: the trained part, its y-range from
-    the curves after the first tenth of the budget and the reference levels, up to 0 (the best return)."""
+    the curves (their bands) after the first tenth of the budget and the zero-torque level, up to 0
+    (the best return)."""
     figure, (whole, trained) = plt.subplots(1, 2, figsize=(10, 4.5), gridspec_kw={"width_ratios": [1, 2.6]})
     for method in methods:
         for axes in (whole, trained):
@@ -256,7 +263,8 @@ def plot_curves(groups: dict[tuple[str, str], CurveGroup], condition: str, metho
         group = groups[method, condition]
         late = group.steps >= 0.1 * group.steps.max()
         band = group.band
-        lows.append(float(np.min((band.lower if band.lower is not None else band.mean)[late])))
+        lower = band.lower if band.lower is not None else band.mean - group.ci_widths[0] / 2.0
+        lows.append(float(np.min(lower[late])))
     trained.set_ylim(min(lows) - 0.5, 0.0)
     episodes = groups[methods[0], condition].summaries[0]["spec"]["eval_episodes"]
     whole.set_ylabel(f"average return ({episodes} deterministic episodes)")
@@ -308,20 +316,21 @@ def write_report(out_dir: str | Path, settings: metrics.SampleEfficiencySettings
     if faults:
         sections += ["## Table 2: faulty environments", faults]
     sections.append("## Learning curves")
-    spec = next(iter(groups.values())).summaries[0]["spec"]
-    references = reference_levels(spec["eval_seed"], spec["eval_episodes"])
+    references = {}
     for condition, label in CONDITION_LABELS.items():
         methods = _ordered({method for method, cond in groups if cond == condition})
         if not methods:
             continue
+        spec = groups[methods[0], condition].summaries[0]["spec"]
+        references[condition] = reference_levels(condition, spec["eval_seed"], spec["eval_episodes"])
         name = f"curves_{condition}.png"
-        plot_curves(groups, condition, methods, f"{label}: mean over seeds; shaded: 95% bootstrap interval over "
-                    "seeds (1 seed: its eval CI)", report_dir / name, references)
+        plot_curves(groups, condition, methods, f"{label}: mean over seeds; shaded: {BAND_LABEL}",
+                    report_dir / name, references[condition])
         sections.append(f"![{label}]({name})")
     ablation = [method for method in ABLATION_METHODS if (method, "normal") in groups]
     if len(ablation) >= 2:
-        plot_curves(groups, "normal", ablation, "Ablation (normal): CFlowNets and WINFlowNets variants; shaded: 95% "
-                    "bootstrap interval over seeds", report_dir / "ablation_normal.png", references)
+        plot_curves(groups, "normal", ablation, f"Ablation (normal): CFlowNets and WINFlowNets variants; shaded: "
+                    f"{BAND_LABEL}", report_dir / "ablation_normal.png", references["normal"])
         sections += ["## Ablation", "![ablation](ablation_normal.png)"]
     if any(method == "winflownets" for method, _ in groups):
         plot_ci_width(groups, report_dir / "ci_width_winflownets.png")

@@ -450,12 +450,13 @@ class WINFlowNetsAgent:
         try:
             agent = cls(WINFlowNetsConfig.from_dict(state["config"]), int(state["state_dim"]), int(state["action_dim"]))
             agent._load_state(state)
+            rng = state["rng"]
+            global_states = (rng["torch_global"], rng["numpy_global"], rng["python_global"])
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise checkpoint.CheckpointError(f"{path}: checkpoint content does not fit a WINFlowNets agent: {error!r}") from None
-        rng = state["rng"]
-        torch.set_rng_state(rng["torch_global"])
-        np.random.set_state(rng["numpy_global"])
-        random.setstate(rng["python_global"])
+        torch.set_rng_state(global_states[0])
+        np.random.set_state(global_states[1])
+        random.setstate(global_states[2])
         return agent
 
     def _load_state(self, state: dict[str, Any]) -> None:

@@ -22,7 +22,7 @@ RUNTIME_FIELDS = frozenset({
     "flow_reward", "reward_temperature", "sparse_reward_min", "flow_reward_scale", "flow_eps", "flow_actions",
     "flow_batch_episodes", "flow_updates_per_episode", "retrieval_batch_size", "retrieval_updates_per_episode",
     "flow_beta", "discount", "target_update_rate", "control_cost", "flow_batch", "flow_batch_size", "inflow_edges",
-    "outflow_actions", "outflow_local_actions", "outflow_local_width", "matmul_precision",
+    "outflow_actions", "outflow_local_actions", "outflow_local_width",
 })
 VARIANTS = ("winflownets", "cflownets", "winflownets_v1", "winflownets_v2")
 FLOW_REWARDS = ("exp_return", "sparse_terminal", "exp_dense")

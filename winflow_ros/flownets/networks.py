@@ -7,6 +7,7 @@ the arithmetic is that of one Linear over the concatenation, without building th
 """
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -16,22 +17,40 @@ from torch import nn
 MATMUL_PRECISIONS = ("bf16", "ieee")
 
 
+_precision_lock = threading.Lock()
+_precision_users = 0
+_precision_saved = ""
+
+
 @contextmanager
 def matmul_precision(precision: str) -> Iterator[None]:
     """float32 matrix products inside the block at `precision` (oneDNN, PyTorch's CPU backend).
 
-    "bf16" rounds the factors to bfloat16 and accumulates in float32 (relative error about 2.5e-3),
-    2-2.5x faster on CPUs with AMX or AVX512-BF16, where the networks' matrix products are most of a
-    training step; "ieee" is full float32. The setting is process-wide, so it is set only around the
-    agent's own work and restored after.
+    "bf16" rounds the factors to bfloat16 and accumulates in float32 (relative error about 2.5e-3 per
+    product; at flow_beta 100 that moves the sampler's probabilities noticeably, so a policy's figures
+    hold for the precision it ran with), 2-2.5x faster on CPUs with AMX or AVX512-BF16, where the
+    networks' matrix products are most of a training step; PyTorch uses float32 on CPUs without
+    them, so bf16 results reproduce bitwise only on the same kind of CPU. "ieee" is full float32.
+    PyTorch's setting is process-wide: the first block to enter sets it and the last to leave
+    restores it, so blocks of two threads (realtime acting and training) may overlap; they must ask
+    for the same precision (matmul_precision is fixed for a running agent).
     """
+    global _precision_users, _precision_saved
     settings = torch.backends.mkldnn.matmul
-    previous = settings.fp32_precision
-    settings.fp32_precision = precision
+    with _precision_lock:
+        if _precision_users == 0:
+            _precision_saved = settings.fp32_precision
+            settings.fp32_precision = precision
+        elif settings.fp32_precision != precision:
+            raise RuntimeError(f"matmul precision {precision!r} asked for inside a {settings.fp32_precision!r} block")
+        _precision_users += 1
     try:
         yield
     finally:
-        settings.fp32_precision = previous
+        with _precision_lock:
+            _precision_users -= 1
+            if _precision_users == 0:
+                settings.fp32_precision = _precision_saved
 
 
 class _PairMLP(nn.Module):
