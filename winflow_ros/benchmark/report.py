@@ -44,7 +44,7 @@ FAULT_CONDITIONS = ("actuator_damage", "reduced_rom")
 ABLATION_METHODS = ("cflownets", "winflownets_v1", "winflownets_v2", "winflownets")
 # With 3 seeds the percentile bootstrap of the mean is nearly the seeds' range and covers the true
 # mean about 75 % of the time (simulated), so the label does not call it a 95 % interval.
-BAND_LABEL = "2.5-97.5 % bootstrap percentiles of the seed mean (1 seed: its eval CI)"
+BAND_LABEL = "bootstrap 2.5-97.5 % of the seed mean (1 seed: eval CI)"
 
 
 class ReportError(RuntimeError):
@@ -244,7 +244,7 @@ def _save_figure(figure: plt.Figure, path: Path) -> None:
 
 def plot_curves(groups: dict[tuple[str, str], CurveGroup], condition: str, methods: list[str], title: str, path: Path,
                 references: dict[str, float]) -> None:
-    """Left: the whole run (warm-up included); right, the main panel: the trained part, its y-range from
+    """Left: the whole curve (warm-up included); right, the main panel: the trained part, its y-range from
     the curves (their bands) after the first tenth of the budget and the zero-torque level, up to 0
     (the best return)."""
     figure, (whole, trained) = plt.subplots(1, 2, figsize=(10, 4.5), gridspec_kw={"width_ratios": [1, 2.6]})
@@ -268,7 +268,7 @@ def plot_curves(groups: dict[tuple[str, str], CurveGroup], condition: str, metho
     trained.set_ylim(min(lows) - 0.5, 0.0)
     episodes = groups[methods[0], condition].summaries[0]["spec"]["eval_episodes"]
     whole.set_ylabel(f"average return ({episodes} deterministic episodes)")
-    whole.set_title("whole run", fontsize=9)
+    whole.set_title("whole curve (warm-up included)", fontsize=9)
     trained.set_title(title, fontsize=9)
     trained.legend(fontsize=7, loc="lower right")
     figure.tight_layout()
