@@ -259,15 +259,33 @@ def test_policy_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path: Path, 
                                          "log_every_episodes": 3})
     with node_process("sim_bridge.sim_node", ros_args(SIM_YAML, {"mode": "lockstep"}), log_path=tmp_path / "sim.log"):
         with node_process("winflow_ros.policy_node", policy_args, log_path=tmp_path / "policy.log") as policy:
-            probe.wait(lambda: any(e["phase"] == "dual" and e["episode"] >= 9 for e in probe.episodes), 180,
-                       "dual-phase training past a few checkpoints")
+            progress = re.compile(r"episode \d+ \| env steps \d+ \| phase dual \| return")
+            probe.wait(lambda: any(e["phase"] == "dual" and e["episode"] >= 9 for e in probe.episodes)
+                       and progress.search((tmp_path / "policy.log").read_text()) is not None, 180,
+                       "dual-phase training past a few checkpoints, with a progress line")
             os.killpg(policy.pid, signal.SIGKILL)
             assert policy.wait(timeout=10) == -signal.SIGKILL
         saved = WINFlowNetsAgent.load(checkpoint)  # a kill never leaves a torn file (atomic writes)
         assert saved.episodes >= 8 and saved.episodes % 2 == 0 and saved.phase == "dual"
+        # Records the killed node published before it died may still be on their way: let them land,
+        # then hold the sim until this probe hears the new node, so none of its records is missed.
+        from std_srvs.srv import SetBool
+
+        pause = probe.node.create_client(SetBool, "/reacher_sim/pause")
+        assert probe.call(pause, SetBool.Request(data=True)).success
+        for _ in range(20):
+            probe.spin()
         before = len(probe.episodes)
         again_log = tmp_path / "policy_again.log"
+        def publishers() -> set[bytes]:  # the killed node's stay in the graph until their lease ends
+            return {bytes(info.endpoint_gid) for info in probe.node.get_publishers_info_by_topic("/learning/episode")}
+
+        known = publishers()
         with node_process("winflow_ros.policy_node", policy_args, log_path=again_log):
+            probe.wait(lambda: publishers() - known, 60, "the resumed node's learning/episode publisher")
+            for _ in range(20):
+                probe.spin()
+            assert probe.call(pause, SetBool.Request(data=False)).success
             probe.wait(lambda: any(not e["evaluation"] for e in probe.episodes[before:]), 60,
                        "the resumed agent's first training episode")
             assert probe.set("training", False).successful  # act only: the progress line says so
@@ -280,7 +298,6 @@ def test_policy_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path: Path, 
             in again_log.read_text())
     assert re.search(r"act-only episode \| return -?[\d.]+ \(argmax of F\) \| training is off: nothing stored or "
                      r"trained, agent at \d+ episodes", again_log.read_text())
-    assert re.search(r"episode \d+ \| env steps \d+ \| phase dual \| return", (tmp_path / "policy.log").read_text())
 
     # A checkpoint that cannot be read stops the start (it is never overwritten); resume:=false starts afresh.
     checkpoint.write_bytes(b"not a checkpoint")
