@@ -42,9 +42,8 @@ from sim_bridge.gym_env import make_env  # noqa: E402
 from winflow_ros.analysis import SAMPLED_EPISODES  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.networks import matmul_precision  # noqa: E402
-from winflow_ros.flownets.trainer import (  # noqa: E402
-    UniformRandomPolicy, ZeroTorquePolicy, evaluate, run_episode,
-)
+from winflow_ros.benchmark.report import reference_levels  # noqa: E402
+from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
 
 DEFAULTS = Path(__file__).resolve().parents[1] / "config" / "winflownets.yaml"
 STATE_DIM, ACTION_DIM = 10, 2
@@ -257,12 +256,6 @@ def learning_run(job: tuple[str, dict[str, Any], int, int, int]) -> dict[str, An
     return {"name": name, "seed": seed, "curve": curve, "sampled_final": sampled_final, "seconds": seconds}
 
 
-def reference_returns() -> dict[str, float]:
-    """Returns of two fixed policies on the evaluation episodes, for scale: zero torque and uniform random."""
-    policies = {"zero action": ZeroTorquePolicy(ACTION_DIM), "uniform random": UniformRandomPolicy(ACTION_DIM)}
-    return {label: evaluate(make_env(seed=EVAL_SEED), policy, 10, EVAL_SEED)[0] for label, policy in policies.items()}
-
-
 def final_return(run: dict) -> float:
     """A run's final return: the mean of its last 3 evaluations."""
     return statistics.fmean(m for _, m in run["curve"][-3:])
@@ -290,7 +283,7 @@ def bench_compare(args: argparse.Namespace) -> None:
     jobs = [(name, config.to_dict(), seed, args.steps, args.eval_every) for name, config in configs for seed in args.seeds]
     print(f"learning comparison: {args.steps} env steps, seeds {args.seeds}, evaluation every {args.eval_every} steps "
           f"(10 deterministic episodes, dense Reacher-v5 return), {args.jobs} process(es)")
-    for label, value in reference_returns().items():
+    for label, value in reference_levels("normal", EVAL_SEED, 10).items():
         print(f"  reference, {label}: {value:.2f}")
     if args.jobs > 1:
         with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:

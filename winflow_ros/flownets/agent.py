@@ -70,8 +70,9 @@ def select_action(
     uniform: bool,
     deterministic: bool,
     generator: torch.Generator,
+    precision: str,
 ) -> np.ndarray:
-    """One action in [-1, 1]^A for state obs.
+    """One action in [-1, 1]^A for state obs (F's products at `precision`, networks.matmul_precision).
 
     uniform (warm-up, pretrain, unless deterministic): a uniform action, which is what picking one of
     M uniform candidates uniformly gives. Otherwise M uniform candidates a_i, then the argmax of
@@ -80,7 +81,7 @@ def select_action(
     """
     if uniform and not deterministic:
         return (torch.rand(action_dim, generator=generator) * 2.0 - 1.0).numpy()
-    with torch.inference_mode():
+    with torch.inference_mode(), matmul_precision(precision):
         candidate_actions = torch.rand((candidates, action_dim), generator=generator) * 2.0 - 1.0
         log_flows = flow(torch.from_numpy(obs).unsqueeze(0), candidate_actions)
         if deterministic:
@@ -115,10 +116,10 @@ class FlowActor:
         """As WINFlowNetsAgent.act, with the network of the last sync_from."""
         flow, uniform, scale = self._flow, self._uniform, self._scale
         state = finite_vector("obs", obs, flow.state_in.in_features, np.float32)
-        with matmul_precision(self._precision):
-            return select_action(
-                flow, state, self._action_dim, self._candidates, scale, uniform, deterministic, self._generator
-            )
+        return select_action(
+            flow, state, self._action_dim, self._candidates, scale, uniform, deterministic, self._generator,
+            self._precision,
+        )
 
 
 class WINFlowNetsAgent:
@@ -242,11 +243,10 @@ class WINFlowNetsAgent:
         state = finite_vector("obs", obs, self.state_dim, np.float32)
         generator = self._eval_rng if deterministic else self._act_rng
         config = self.config
-        with matmul_precision(config.matmul_precision):
-            return select_action(
-                self.flow, state, self.action_dim, config.candidate_actions, log_flow_scale(config),
-                self.acts_uniformly, deterministic, generator,
-            )
+        return select_action(
+            self.flow, state, self.action_dim, config.candidate_actions, log_flow_scale(config),
+            self.acts_uniformly, deterministic, generator, config.matmul_precision,
+        )
 
     def make_actor(self) -> FlowActor:
         """An independent actor (own copy of F, own seeded generator); refresh it with actor.sync_from(agent)."""
