@@ -31,7 +31,7 @@ flow_hidden: 128
 flow_layers: 2
 retrieval_hidden: 128
 retrieval_layers: 3
-matmul_precision: bf16          # float32 matrix products: bf16 (bfloat16 factors, float32 sums; 2-2.5x faster with AMX) | ieee
+matmul_precision: bf16          # float32 matrix products: bf16 (bfloat16 factors, float32 sums; faster with AMX) | ieee
 
 # optimisation (Adam)
 flow_lr: 0.001

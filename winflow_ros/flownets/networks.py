@@ -28,7 +28,7 @@ def matmul_precision(precision: str) -> Iterator[None]:
 
     "bf16" rounds the factors to bfloat16 and accumulates in float32 (relative error about 2.5e-3 per
     product; at flow_beta 100 that moves the sampler's probabilities noticeably, so a policy's figures
-    hold for the precision it ran with), 2-2.5x faster on CPUs with AMX or AVX512-BF16, where the
+    hold for the precision it ran with), faster on CPUs with AMX or AVX512-BF16 (docs/learning.md), where the
     networks' matrix products are most of a training step; PyTorch uses float32 on CPUs without
     them, so bf16 results reproduce bitwise only on the same kind of CPU. "ieee" is full float32.
     PyTorch's setting is process-wide: the first block to enter sets it and the last to leave
