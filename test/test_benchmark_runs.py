@@ -4,7 +4,7 @@ Real MuJoCo, real WINFlowNets and SB3 training at tiny budgets.
 """
 import pytest
 
-from winflow_ros.benchmark.runs import RunSpec, execute_run, flownets_spec_config
+from winflow_ros.benchmark.runs import RunSpec, execute_chain, execute_run, flownets_spec_config
 from winflow_ros.flownets import WINFlowNetsConfig
 
 NORMAL_STEPS, FAULT_STEPS, EVAL_EVERY = 200, 100, 50
@@ -93,6 +93,33 @@ def test_a_resumed_run_gives_the_records_of_an_uninterrupted_one(tmp_path, metho
     assert resumed["timing"]["resumed_from_step"] == resumed_from
     assert resumed["timing"]["sessions"] == 2
     assert without_wall_time(resumed["records"]) == without_wall_time(straight["records"])
+    assert resumed["counters"] == straight["counters"]  # the sampled returns are carried in the checkpoint
+
+
+@pytest.mark.parametrize("method", ["winflownets", "sac"])
+def test_a_chain_trains_the_normal_phase_once_and_gives_the_records_of_separate_runs(tmp_path, method):
+    damage, rom = tiny_spec(method, "actuator_damage"), tiny_spec(method, "reduced_rom")
+    alone = [execute_run(spec.to_dict(), None, progress=lambda line: None) for spec in (damage, rom)]
+    lines: list[str] = []
+    folders = [str(tmp_path / "damage"), str(tmp_path / "rom")]
+    chained = execute_chain([damage.to_dict(), rom.to_dict()], folders, progress=lines.append)
+    for run_alone, run_chained in zip(alone, chained):
+        assert without_wall_time(run_chained["records"]) == without_wall_time(run_alone["records"])
+        assert run_chained["counters"] == run_alone["counters"]
+    # The second run trained only its fault phase: it started at the first run's switch.
+    assert any(f"resuming from the normal phase of {damage.run_id} at step {NORMAL_STEPS}" in line for line in lines)
+    assert not any(line.startswith(f"[{rom.run_id}] normal") for line in lines)
+    assert chained[1]["timing"]["normal_phase_from"] == damage.run_id
+    assert chained[0]["timing"]["normal_phase_from"] is None
+    # Started again, a chain whose runs have finished returns their results without training.
+    lines.clear()
+    again = execute_chain([damage.to_dict(), rom.to_dict()], folders, progress=lines.append)
+    assert again == chained and lines == []
+
+
+def test_a_chain_refuses_runs_with_different_normal_phases():
+    with pytest.raises(ValueError, match="must share their normal phase"):
+        execute_chain([tiny_spec("sac").to_dict(), tiny_spec("sac", seed=1).to_dict()], [None, None])
 
 
 @pytest.mark.parametrize(

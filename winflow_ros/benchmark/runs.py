@@ -17,6 +17,12 @@ straight through: WINFlowNets checkpoints at evaluation points hold the agent's 
 training env is re-seeded from (seed, step) at every evaluation point in both cases; SB3 learners
 checkpoint at the start of the fault phase, where the model's random generators and the env are
 re-seeded from (seed, step) in both cases too.
+
+Shared normal phase: fault runs of one method and seed with the same normal phase (same spec but for
+condition and fault_steps) train identically until the switch, so execute_chain trains it once. The
+first run of a chain writes its learner at the end of the normal phase, before the switch, into each
+later run's checkpoint folder as that run's own checkpoint; each later run resumes from it, so its
+records are those it would give alone (tested), for a quarter to a third less compute.
 """
 from __future__ import annotations
 
@@ -30,7 +36,7 @@ import platform
 import shutil
 import time
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -139,6 +145,12 @@ class RunSpec:
         return f"{self.method}__{self.condition}__s{self.seed}"
 
     @property
+    def normal_phase_key(self) -> str:
+        """Equal for runs whose normal phase is the same: all of the spec but condition and fault_steps."""
+        shared = {key: value for key, value in self.to_dict().items() if key not in ("condition", "fault_steps")}
+        return json.dumps(shared, sort_keys=True)
+
+    @property
     def total_steps(self) -> int:
         return self.normal_steps + self.fault_steps
 
@@ -229,23 +241,27 @@ class _FlowNetsLearner:
                 reset_seed = derived_seed(self._spec.seed, agent.env_steps)
 
     def save(self, directory: Path, tag: str) -> list[str]:
-        name = f"agent-{tag}.ckpt"
+        """The agent, and the sampled returns so far, so that a resumed run reports the same ones."""
+        name, returns_name = f"agent-{tag}.ckpt", f"sampled-{tag}.json"
         self.agent.save(directory / name)
-        return [name]
+        atomic_write_text(directory / returns_name, json.dumps(list(self._sampled_returns)))
+        return [name, returns_name]
 
     @classmethod
     def restore(cls, spec: RunSpec, train_env: ReacherFaultEnv, directory: Path, files: list[str]) -> _FlowNetsLearner:
         agent = WINFlowNetsAgent.load(directory / files[0])
         if agent.config.to_dict() != spec.flownets_config:
             raise CheckpointError(f"{directory / files[0]} holds an agent with another config")
-        return cls(spec, train_env, agent)
+        learner = cls(spec, train_env, agent)
+        learner._sampled_returns.extend(float(value) for value in json.loads((directory / files[1]).read_text("utf-8")))
+        return learner
 
     def method_config(self) -> dict[str, Any]:
         return self.agent.config.to_dict()
 
     def extra_counters(self) -> dict[str, Any]:
         """Also the sampled return: mean dense return of the last SAMPLED_EPISODES dual-phase training
-        episodes (after a resume: of the last session; null when it had none)."""
+        episodes (null when there were none)."""
         returns = list(self._sampled_returns)
         return {"pretrain_env_steps": self.agent.pretrain_env_steps, "final_phase": self.agent.phase,
                 "sampled_return": float(np.mean(returns)) if returns else None, "sampled_episodes": len(returns)}
@@ -442,8 +458,11 @@ class _Run:
         checkpoint_dir: Path | None,
         checkpoint_interval_s: float,
         progress: Callable[[str], None],
+        normal_phase_to: Sequence[tuple[RunSpec, Path]] = (),
     ) -> None:
         self.spec = spec
+        self.normal_phase_to = list(normal_phase_to)
+        self.normal_phase_from: str | None = None
         self.checkpoint_dir = checkpoint_dir
         self.checkpoint_interval_s = checkpoint_interval_s
         self.progress = progress
@@ -471,7 +490,7 @@ class _Run:
                 if learner.env_steps != state["env_steps"]:
                     raise CheckpointError(f"checkpoint is at step {learner.env_steps}, its state says {state['env_steps']}")
             except (
-                CheckpointError, OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile,
+                CheckpointError, OSError, ValueError, KeyError, IndexError, TypeError, EOFError, zipfile.BadZipFile,
                 pickle.UnpicklingError,
             ) as error:
                 self.progress(f"[{self.spec.run_id}] cannot resume ({type(error).__name__}: {error}); starting over")
@@ -480,7 +499,9 @@ class _Run:
                 self.timing = timing
                 self.resumed_from_step = learner.env_steps
                 self._session_start_steps = learner.env_steps
-                self.progress(f"[{self.spec.run_id}] resuming from its checkpoint at step {learner.env_steps}")
+                self.normal_phase_from = state.get("normal_phase_from")
+                source = f"the normal phase of {self.normal_phase_from}" if self.normal_phase_from else "its checkpoint"
+                self.progress(f"[{self.spec.run_id}] resuming from {source} at step {learner.env_steps}")
                 return learner
         if self.checkpoint_dir is not None:
             shutil.rmtree(self.checkpoint_dir, ignore_errors=True)
@@ -507,23 +528,38 @@ class _Run:
         if self.checkpoint_dir is None:
             return
         started = time.perf_counter()
-        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
-        tag = str(self.learner.env_steps)
-        files = self.learner.save(self.checkpoint_dir, tag)
+        self._write_checkpoint(self.checkpoint_dir, self.spec, self.records)
         self.timing.checkpoint_s += time.perf_counter() - started
+        self._last_checkpoint = time.perf_counter()
+
+    def _write_checkpoint(self, directory: Path, spec: RunSpec, records: list[dict[str, Any]]) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        files = self.learner.save(directory, str(self.learner.env_steps))
         state = {
             "schema": _CHECKPOINT_SCHEMA,
-            "spec": self.spec.to_dict(),
+            "spec": spec.to_dict(),
             "env_steps": self.learner.env_steps,
             "files": files,
-            "records": self.records,
+            "records": records,
             "timing": dataclasses.asdict(self._timing_now()),
+            "normal_phase_from": self.normal_phase_from if spec == self.spec else self.spec.run_id,
         }
-        atomic_write_text(self.checkpoint_dir / "state.json", json.dumps(state))
-        for stale in self.checkpoint_dir.iterdir():
+        atomic_write_text(directory / "state.json", json.dumps(state))
+        for stale in directory.iterdir():
             if stale.name != "state.json" and stale.name not in files:
                 stale.unlink()
-        self._last_checkpoint = time.perf_counter()
+
+    def _hand_on_normal_phase(self) -> None:
+        """Give the learner at the end of the normal phase to the chain's later runs, as their checkpoint.
+
+        A run whose folder already holds a checkpoint of its own keeps it (it has progress to resume).
+        """
+        normal_records = [record for record in self.records if record["phase"] == "normal"]
+        for spec, directory in self.normal_phase_to:
+            if spec.normal_phase_key != self.spec.normal_phase_key:
+                raise ValueError(f"{spec.run_id} has another normal phase than {self.spec.run_id}")
+            if not (directory / "state.json").exists():
+                self._write_checkpoint(directory, spec, normal_records)
 
     # ------------------------------------------------------------ evaluation
     def _timing_now(self) -> _Timing:
@@ -579,9 +615,11 @@ class _Run:
             if self.learner.env_steps >= phase.end:
                 continue
             self._phase = phase
+            evaluated_start = any(r["phase"] == phase.name and r["phase_step"] == 0 for r in self.records)
+            if phase.name == "fault" and self.learner.env_steps == phase.start and not evaluated_start:
+                self._hand_on_normal_phase()  # before the switch and its evaluation change anything
             self.learner.set_fault(phase.fault)
             self.eval_env.set_fault(phase.fault)
-            evaluated_start = any(r["phase"] == phase.name and r["phase_step"] == 0 for r in self.records)
             if self.learner.env_steps == phase.start and not evaluated_start:
                 self._evaluate(phase.start)
                 if phase.start > 0:
@@ -602,6 +640,7 @@ class _Run:
                 "train_s": train_s,
                 "env_steps_per_s": self.learner.env_steps / train_s,
                 "resumed_from_step": self.resumed_from_step,
+                "normal_phase_from": self.normal_phase_from,
             },
             "versions": software_versions(),
         }
@@ -636,8 +675,46 @@ def execute_run(
     The result holds the spec, the evaluation records, the method's hyperparameters and timing;
     the sweep adds the metrics and writes the files. Progress lines go to `progress` (default: stdout).
     """
+    (result,) = execute_chain([spec_dict], [checkpoint_dir], checkpoint_interval_s, progress)
+    return result
+
+
+def execute_chain(
+    spec_dicts: Sequence[dict[str, Any]],
+    checkpoint_dirs: Sequence[str | None],
+    checkpoint_interval_s: float = 300.0,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run specs one after another in this process; later runs start from an earlier one's normal phase.
+
+    Every spec must have the same normal_phase_key. Each finished run's result is also kept in its
+    checkpoint folder (result.json), so a chain that is stopped and started again skips it.
+    """
     torch.set_num_threads(1)
-    spec = RunSpec.from_dict(spec_dict)
+    specs = [RunSpec.from_dict(values) for values in spec_dicts]
+    if len({spec.normal_phase_key for spec in specs}) > 1:
+        raise ValueError("a chain's runs must share their normal phase: " + ", ".join(spec.run_id for spec in specs))
+    directories = [None if directory is None else Path(directory) for directory in checkpoint_dirs]
     report = progress or (lambda line: print(line, flush=True))
-    run = _Run(spec, None if checkpoint_dir is None else Path(checkpoint_dir), checkpoint_interval_s, report)
-    return run.execute()
+    results = []
+    for index, (spec, directory) in enumerate(zip(specs, directories, strict=True)):
+        result = _finished_result(spec, directory)
+        if result is None:
+            later = [(s, d) for s, d in zip(specs[index + 1:], directories[index + 1:]) if d is not None]
+            result = _Run(spec, directory, checkpoint_interval_s, report, later).execute()
+            if directory is not None:
+                atomic_write_text(directory / "result.json", json.dumps(result))
+        results.append(result)
+    return results
+
+
+def _finished_result(spec: RunSpec, directory: Path | None) -> dict[str, Any] | None:
+    """The result a stopped chain left in the run's folder, if it is for this spec."""
+    path = None if directory is None else directory / "result.json"
+    if path is None or not path.is_file():
+        return None
+    try:
+        result = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return result if isinstance(result, dict) and result.get("spec") == spec.to_dict() else None

@@ -1,8 +1,10 @@
 """A sweep: methods x conditions x seeds, run in parallel on local cores or as Ray tasks, resumable.
 
-Each run executes in a worker process of its own (local: a spawn-context process pool; Ray: one
-task with num_cpus=1), with one torch thread, and returns its raw result; this driver process adds
-the metrics and writes the files, so both back ends produce the same files from the same runs.
+Each run executes in a worker process (local: a spawn-context process pool; Ray: one task with
+num_cpus=1), with one torch thread, and returns its raw result; this driver process adds the metrics
+and writes the files, so both back ends produce the same files from the same runs. Fault runs of one
+method and seed share their normal phase: they go to one worker as a chain (runs.execute_chain),
+which trains that phase once.
 
 Resuming: a run whose summary is valid and made for the same spec is skipped; a run with a missing
 or damaged summary is redone, from its own checkpoint when it has one (runs.execute_run). A summary
@@ -23,7 +25,7 @@ from typing import Any
 
 from winflow_ros.benchmark import metrics
 from winflow_ros.benchmark.results import ResultStore, build_summary
-from winflow_ros.benchmark.runs import RunSpec, execute_run
+from winflow_ros.benchmark.runs import RunSpec, execute_chain
 
 # Rough training cost per env step on one core of the 2-core development machine (ms), only to
 # start the longest runs first, so that the pool does not end with one long run on one core.
@@ -123,6 +125,20 @@ class _RayExecutor:
         self._ray.shutdown()
 
 
+def _chains(specs: Sequence[RunSpec]) -> list[list[RunSpec]]:
+    """Fault runs grouped by their normal phase (one chain each), normal runs alone; longest first (LPT)."""
+    groups: dict[str, list[RunSpec]] = {}
+    for spec in specs:
+        key = spec.run_id if spec.condition == "normal" else spec.normal_phase_key
+        groups.setdefault(key, []).append(spec)
+
+    def cost(chain: list[RunSpec]) -> float:
+        steps = chain[0].normal_steps + sum(spec.fault_steps for spec in chain)
+        return steps * _MS_PER_STEP[chain[0].method]
+
+    return sorted(groups.values(), key=lambda chain: -cost(chain))
+
+
 def run_sweep(
     specs: Sequence[RunSpec],
     store: ResultStore,
@@ -143,39 +159,48 @@ def run_sweep(
     if not todo:
         log(f"[sweep] all {len(specs)} runs are complete")
         return outcome
-    todo.sort(key=lambda spec: -spec.total_steps * _MS_PER_STEP[spec.method])  # longest first (LPT scheduling)
-    where = f"Ray cluster {ray_address}" if ray_address else f"{min(workers, len(todo))} local worker process(es)"
-    log(f"[sweep] {len(todo)} run(s) to do, {len(done)} already complete; running on {where}")
-    executor = _RayExecutor(ray_address) if ray_address else _local_executor(min(workers, len(todo)))
+    chains = _chains(todo)
+    where = f"Ray cluster {ray_address}" if ray_address else f"{min(workers, len(chains))} local worker process(es)"
+    shared = sum(len(chain) - 1 for chain in chains)
+    log(
+        f"[sweep] {len(todo)} run(s) to do, {len(done)} already complete; running on {where}"
+        + (f"; {shared} run(s) start from another run's normal phase" if shared else "")
+    )
+    executor = _RayExecutor(ray_address) if ray_address else _local_executor(min(workers, len(chains)))
     started = time.perf_counter()
     try:
         futures = {
             executor.submit(
-                execute_run, spec.to_dict(), str(store.checkpoint_dir(spec.run_id)), checkpoint_interval_s
-            ): spec
-            for spec in todo
+                execute_chain,
+                [spec.to_dict() for spec in chain],
+                [str(store.checkpoint_dir(spec.run_id)) for spec in chain],
+                checkpoint_interval_s,
+            ): chain
+            for chain in chains
         }
         for future in concurrent.futures.as_completed(futures):
-            spec = futures[future]
+            chain = futures[future]
             try:
-                result = future.result()
-            except Exception as error:  # noqa: BLE001 - one failed run must not stop the others
-                outcome.failed[spec.run_id] = f"{type(error).__name__}: {error}"
-                log(f"[sweep] FAILED {spec.run_id}: {type(error).__name__}: {error}")
+                results = future.result()
+            except Exception as error:  # noqa: BLE001 - one failed chain must not stop the others
+                for spec in chain:
+                    outcome.failed[spec.run_id] = f"{type(error).__name__}: {error}"
+                    log(f"[sweep] FAILED {spec.run_id}: {type(error).__name__}: {error}")
                 continue
-            summary = build_summary(result, settings)
-            store.write_run(summary, result["records"])
-            outcome.completed.append(spec.run_id)
-            run_metrics = summary["metrics"]
-            efficiency = run_metrics["sample_efficiency_steps"]
-            finished = len(outcome.completed) + len(outcome.failed)
-            log(
-                f"[sweep] done {finished}/{len(todo)} {spec.run_id}: final {run_metrics['final_mean']:.2f}"
-                f" ± {run_metrics['final_std']:.2f}, sample efficiency "
-                f"{'not stabilised' if efficiency is None else f'{efficiency} steps'},"
-                f" {summary['timing']['env_steps_per_s']:.0f} env steps/s;"
-                f" sweep elapsed {time.perf_counter() - started:.0f}s"
-            )
+            for spec, result in zip(chain, results, strict=True):
+                summary = build_summary(result, settings)
+                store.write_run(summary, result["records"])
+                outcome.completed.append(spec.run_id)
+                run_metrics = summary["metrics"]
+                efficiency = run_metrics["sample_efficiency_steps"]
+                finished = len(outcome.completed) + len(outcome.failed)
+                log(
+                    f"[sweep] done {finished}/{len(todo)} {spec.run_id}: final {run_metrics['final_mean']:.2f}"
+                    f" ± {run_metrics['final_std']:.2f}, sample efficiency "
+                    f"{'not stabilised' if efficiency is None else f'{efficiency} steps'},"
+                    f" {summary['timing']['env_steps_per_s']:.0f} env steps/s;"
+                    f" sweep elapsed {time.perf_counter() - started:.0f}s"
+                )
     except KeyboardInterrupt:
         executor.shutdown(wait=False, cancel_futures=True)
         log("[sweep] interrupted; run the same command again to resume")
