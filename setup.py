@@ -8,7 +8,7 @@ PACKAGE = "winflow_ros"
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["winflow_ros", "winflow_ros.*", "sim_bridge", "sim_bridge.*"]),
+    packages=find_packages(include=["winflow_ros", "winflow_ros.*", "sim_bridge", "sim_bridge.*", "winflow_common"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

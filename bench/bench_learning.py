@@ -38,7 +38,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim_bridge.gym_env import make_env  # noqa: E402
+from winflow_ros import task  # noqa: E402
+from winflow_ros.gym_env import make_env  # noqa: E402
 from winflow_ros.analysis import SAMPLED_EPISODES  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.networks import matmul_precision  # noqa: E402
@@ -46,7 +47,7 @@ from winflow_ros.benchmark.report import reference_levels  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
 
 DEFAULTS = Path(__file__).resolve().parents[1] / "config" / "winflownets.yaml"
-STATE_DIM, ACTION_DIM = 10, 2
+STATE_DIM, ACTION_DIM = task.OBSERVATION_SIZE, task.ACTION_SIZE
 EVAL_SEED = 1_000_000  # evaluation episodes reset with EVAL_SEED + i: the same targets for every config
 
 

@@ -31,7 +31,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sim_bridge.gym_env import make_env  # noqa: E402
+from winflow_ros.gym_env import make_env  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.trainer import run_episode  # noqa: E402
 from winflow_ros.main_job import Child, node_command, run_environment  # noqa: E402

@@ -12,12 +12,9 @@ from numbers import Integral, Real
 
 import numpy as np
 
+from sim_bridge.arm import JOINT_LIMITS, JOINT_NAMES, N_ACTUATORS
+
 FAULT_NAMES = ("none", "actuator_damage", "reduced_rom", "actuator_damage+reduced_rom")
-N_ACTUATORS = 2
-# The arm joints of Reacher-v5 and their ranges in the model (None: unlimited). ReacherPhysics
-# checks the loaded model against this table, so it cannot silently drift from gymnasium's XML.
-JOINT_LIMITS: dict[str, tuple[float, float] | None] = {"joint0": None, "joint1": (-3.0, 3.0)}
-JOINT_NAMES = tuple(JOINT_LIMITS)
 
 
 class FaultError(ValueError):

@@ -17,12 +17,11 @@ import mujoco
 import numpy as np
 from gymnasium.utils import seeding
 
-from sim_bridge.faults import JOINT_LIMITS, JOINT_NAMES, FaultSpec, validate_actuator_scale, validate_joint_range
-from winflow_ros.validation import finite_vector
+from sim_bridge.arm import CONTROL_PERIOD, FRAME_SKIP, JOINT_LIMITS, JOINT_NAMES, N_ACTUATORS, TIMESTEP
+from sim_bridge.faults import FaultSpec, validate_actuator_scale, validate_joint_range
+from winflow_common.validation import finite_vector
 
 MODEL_PATH = Path(gymnasium.envs.mujoco.__file__).resolve().parent / "assets" / "reacher.xml"
-FRAME_SKIP = 2
-TIMESTEP = 0.01
 
 
 @dataclass(frozen=True)
@@ -46,8 +45,8 @@ class ReacherPhysics:
     """The Reacher-v5 arm: seeded reset, one control step per step(), runtime faults."""
 
     JOINT_NAMES = JOINT_NAMES
-    n_actuators = 2
-    control_dt = TIMESTEP * FRAME_SKIP
+    n_actuators = N_ACTUATORS
+    control_dt = CONTROL_PERIOD
 
     def __init__(self, seed: int | None = None) -> None:
         self._model = mujoco.MjModel.from_xml_path(str(MODEL_PATH))

@@ -23,9 +23,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-from sim_bridge.faults import JOINT_LIMITS, JOINT_NAMES, validate_actuator_scale, validate_joint_range
+from sim_bridge.arm import JOINT_LIMITS, JOINT_NAMES
+from sim_bridge.faults import validate_actuator_scale, validate_joint_range
 from sim_bridge.physics import ArmState, ReacherPhysics, validate_action
-from winflow_ros.node_main import InvalidParameterError, spin_node
+from winflow_common.node_main import InvalidParameterError, spin_node
 
 NODE_NAME = "reacher_sim"
 MODES = ("lockstep", "realtime")

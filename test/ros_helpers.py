@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
-from winflow_ros.processes import start_process_group, stop_process_group
+from winflow_common.processes import start_process_group, stop_process_group
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 

@@ -5,7 +5,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from sim_bridge.faults import FaultError, FaultSpec
-from sim_bridge.gym_env import ReacherFaultEnv, make_env
+from winflow_ros.gym_env import ReacherFaultEnv, make_env
 from winflow_ros.task import EPISODE_STEPS
 
 

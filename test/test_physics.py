@@ -7,7 +7,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim_bridge.physics import FRAME_SKIP, MODEL_PATH, ArmState, ReacherPhysics
+from sim_bridge.arm import FRAME_SKIP
+from sim_bridge.physics import MODEL_PATH, ArmState, ReacherPhysics
 
 
 def integration_state(physics: ReacherPhysics) -> np.ndarray:

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from ros_helpers import REPO_ROOT, node_processes_on_domain, ros_env, wait_until
-from winflow_ros.processes import start_process_group, stop_process_group
+from winflow_common.processes import start_process_group, stop_process_group
 
 SLEEPER = "import time; time.sleep(120)"
 
@@ -25,7 +25,7 @@ def alive(pid: int) -> bool:
 def test_a_child_gets_sigterm_when_its_parent_is_killed() -> None:
     parent_code = (
         "import os, sys, time\n"
-        "from winflow_ros.processes import start_process_group\n"
+        "from winflow_common.processes import start_process_group\n"
         f"child = start_process_group([sys.executable, '-c', {SLEEPER!r}], dict(os.environ))\n"
         "print(child.pid, flush=True)\n"
         "time.sleep(120)\n"

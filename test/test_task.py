@@ -106,7 +106,7 @@ def test_task_layer_imports_no_ros():
     from pathlib import Path
 
     code = (
-        "import sys, winflow_ros.task, sim_bridge.gym_env\n"
+        "import sys, winflow_ros.task, winflow_ros.gym_env\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rosidl_runtime_py') or m.endswith('_msgs')]\n"
         "assert not bad, bad\n"
     )
@@ -115,7 +115,7 @@ def test_task_layer_imports_no_ros():
 
 def test_zero_torque_return_is_the_measured_level() -> None:
     """task.ZERO_TORQUE_RETURN (the analysis's recovery floor) against zero torque on 200 fresh resets."""
-    from sim_bridge.gym_env import make_env
+    from winflow_ros.gym_env import make_env
 
     env = make_env(seed=0)
     returns = []

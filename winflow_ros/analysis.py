@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from winflow_ros import task
-from winflow_ros.atomic_file import atomic_write_bytes
+from winflow_common.atomic_file import atomic_write_bytes
 
 EPISODE_TOPIC = "learning/episode"
 FAULT_TOPIC = "fault_events"

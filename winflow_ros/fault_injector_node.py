@@ -21,10 +21,10 @@ from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
-from sim_bridge.faults import FAULT_NAMES, JOINT_LIMITS, N_ACTUATORS, FaultError, FaultSpec
-from sim_bridge.physics import ReacherPhysics
+from sim_bridge.arm import CONTROL_PERIOD, JOINT_LIMITS, N_ACTUATORS
+from sim_bridge.faults import FAULT_NAMES, FaultError, FaultSpec
 from winflow_ros.fault_schedule import ENTRY_FORMAT, FaultSchedule, ScheduledSwitch, parse_schedule
-from winflow_ros.node_main import spin_node
+from winflow_common.node_main import spin_node
 
 NODE_NAME = "fault_injector"
 FAULT_PARAMETERS = {  # parameter name -> FaultSpec field
@@ -63,7 +63,7 @@ def fault_settings(spec: FaultSpec) -> dict[str, object]:
 
 def _schedule_switches(schedule: Sequence[str]) -> tuple[ScheduledSwitch, ...]:
     """The `schedule` parameter's switches; `step=n` entries count control periods of the sim."""
-    return parse_schedule(list(schedule), ReacherPhysics.control_dt)
+    return parse_schedule(list(schedule), CONTROL_PERIOD)
 
 
 def _same_switch(spec: FaultSpec, other: FaultSpec | None) -> bool:
@@ -238,7 +238,7 @@ class FaultInjectorNode(Node):
             "sim_time": sim_time,
             # The sim's clock in control periods (resets advance it too): what `step=n` schedule entries
             # count. Not the policy's env steps, which reports use as the fault step.
-            "sim_step": round(sim_time / ReacherPhysics.control_dt),
+            "sim_step": round(sim_time / CONTROL_PERIOD),
             "wall_time": time.time(),
             "source": source,
             "sim_parameters": sim_parameter_values(spec),

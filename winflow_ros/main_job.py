@@ -38,7 +38,7 @@ from std_srvs.srv import SetBool, Trigger
 from sim_bridge.faults import FAULT_NAMES
 from winflow_ros.analysis import BagError, analyze
 from winflow_ros.flownets.config import VARIANTS, WINFlowNetsConfig
-from winflow_ros.processes import StopRequest, catch_stop_signals, start_process_group, stop_process_group
+from winflow_common.processes import StopRequest, catch_stop_signals, start_process_group, stop_process_group
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "winflow_ros"

@@ -27,7 +27,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 from std_srvs.srv import Trigger
 
-from winflow_ros.node_main import InvalidParameterError, spin_node
+from winflow_common.node_main import InvalidParameterError, spin_node
 
 NODE_NAME = "recorder"
 STORAGE_PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}

@@ -10,15 +10,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from winflow_ros.validation import finite_vector
+from sim_bridge.arm import JOINT_NAMES, N_ACTUATORS
+from winflow_common.validation import finite_vector
 
 EPISODE_STEPS = 50
 # Mean dense return of zero torque over the reset distribution (targets and start poses): -11.84,
 # standard error 0.15, over 1000 resets of ReacherFaultEnv (seeds 10000-10999). The level a policy
 # must beat to control the arm at all; test_task.py re-measures it.
 ZERO_TORQUE_RETURN = -11.8
-ARM_JOINTS = ("joint0", "joint1")
 OBSERVATION_SIZE = 10
+ACTION_SIZE = N_ACTUATORS  # one normalised torque per joint
 
 
 def observation(
@@ -72,10 +73,10 @@ def observation_from_messages(joint_state: object, target_point: object, fingert
         velocities = list(joint_state.velocity)
     except AttributeError as error:
         raise ValueError(f"joint_state must be JointState-like (.name/.position/.velocity): {error}") from None
-    missing = [joint for joint in ARM_JOINTS if joint not in names]
+    missing = [joint for joint in JOINT_NAMES if joint not in names]
     if missing:
         raise ValueError(f"joint_state lacks joint(s) {missing}; it has {names}")
-    indices = [names.index(joint) for joint in ARM_JOINTS]
+    indices = [names.index(joint) for joint in JOINT_NAMES]
     if max(indices) >= min(len(positions), len(velocities)):
         raise ValueError(
             f"joint_state has {len(names)} names but {len(positions)} positions and {len(velocities)} velocities"

@@ -28,7 +28,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 - the backend must be chosen first
 import numpy as np  # noqa: E402
 
-from sim_bridge.gym_env import make_env  # noqa: E402
+from winflow_ros.gym_env import make_env  # noqa: E402
 from winflow_ros.benchmark import metrics  # noqa: E402
 from winflow_ros.benchmark.runs import CONDITION_FAULTS  # noqa: E402
 from winflow_ros.flownets.trainer import UniformRandomPolicy, ZeroTorquePolicy, evaluate  # noqa: E402

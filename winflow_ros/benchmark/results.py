@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from winflow_ros.atomic_file import atomic_write_bytes, fsync_dir
+from winflow_common.atomic_file import atomic_write_bytes, fsync_dir
 from winflow_ros.benchmark import metrics
 
 RUN_SCHEMA = "winflow_ros.benchmark.run/1"

@@ -53,14 +53,13 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sim_bridge.gym_env import ReacherFaultEnv, make_env
-from sim_bridge.physics import ReacherPhysics
 from winflow_ros import task
 from winflow_ros.analysis import SAMPLED_EPISODES
 from winflow_ros.benchmark import metrics
 from winflow_ros.benchmark.results import atomic_write_text, commit_file
 from winflow_ros.flownets import VARIANTS, CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig
 from winflow_ros.flownets import trainer
+from winflow_ros.gym_env import ReacherFaultEnv, make_env
 
 FLOWNET_METHODS: tuple[str, ...] = VARIANTS
 SB3_ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO, "ddpg": DDPG}
@@ -71,8 +70,6 @@ CONDITIONS: tuple[str, ...] = tuple(CONDITION_FAULTS)
 EPISODE_STEPS = task.EPISODE_STEPS
 DEFAULT_EVAL_EPISODES = 10
 DEFAULT_EVAL_SEED = 1_000_000  # eval episode i resets with eval_seed + i: the same 10 targets for every run
-STATE_DIM = task.OBSERVATION_SIZE
-ACTION_DIM = ReacherPhysics.n_actuators
 _CHECKPOINT_SCHEMA = "winflow_ros.benchmark.checkpoint/1"
 
 
@@ -206,7 +203,7 @@ class _FlowNetsLearner:
     def __init__(self, spec: RunSpec, train_env: ReacherFaultEnv, agent: WINFlowNetsAgent | None = None) -> None:
         self._spec = spec
         self._env = train_env
-        self.agent = agent or WINFlowNetsAgent(WINFlowNetsConfig.from_dict(spec.flownets_config), STATE_DIM, ACTION_DIM)
+        self.agent = agent or WINFlowNetsAgent(WINFlowNetsConfig.from_dict(spec.flownets_config), task.OBSERVATION_SIZE, task.ACTION_SIZE)
         # Training returns (actions sampled from F) of this session's last episodes: the sampled return.
         self._sampled_returns: collections.deque[float] = collections.deque(maxlen=SAMPLED_EPISODES)
 

@@ -36,7 +36,7 @@ from winflow_ros.flownets.losses import (
     FlowBatch, flow_matching_loss, flow_reward, retrieval_loss, soft_flow_matching_loss,
 )
 from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork, matmul_precision
-from winflow_ros.validation import finite_vector
+from winflow_common.validation import finite_vector
 
 PHASES = ("pretrain", "warmup", "dual")
 _ACTOR_STREAM = 1_000

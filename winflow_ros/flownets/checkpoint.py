@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from winflow_ros.atomic_file import atomic_write_bytes
+from winflow_common.atomic_file import atomic_write_bytes
 
 MAGIC = b"WINFLOWNETS-CKPT"
 FORMAT_VERSION = 1

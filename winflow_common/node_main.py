@@ -1,7 +1,7 @@
 """The one `main()` body of the nodes: init, spin, refuse a bad start-up with exit code 2, stop cleanly.
 
 Stopping: SIGINT (Ctrl-C, `ros2 launch`) and SIGTERM (`ros2 launch` after its grace period, or the
-death of a launching process) only set a flag (winflow_ros.processes.catch_stop_signals); the spin
+death of a launching process) only set a flag (winflow_common.processes.catch_stop_signals); the spin
 loop sees it between two callbacks and the node shuts down in order, exit code 0. rclpy's own
 handlers are not used: they raise KeyboardInterrupt wherever the main thread happens to be and
 shut the context down from another thread. Inside a subscription's take_message the
@@ -19,7 +19,7 @@ from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from winflow_ros.processes import catch_stop_signals
+from winflow_common.processes import catch_stop_signals
 
 NodeT = TypeVar("NodeT", bound=Node)
 STOP_POLL_PERIOD = 0.1  # s: the longest an idle node takes to notice a stop signal
