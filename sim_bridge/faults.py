@@ -1,20 +1,25 @@
-"""Fault names, settings and their validation (no ROS, no MuJoCo).
+"""The fault catalogue: each fault, its settings, their checks and the arm knobs it sets (no ROS, no MuJoCo).
 
-The sim node, the fault injector, the Gymnasium env and the physics core all validate through
-this module, so a bad fault setting is refused with the same readable reason everywhere.
+Everything else reads this table: the fault injector declares one parameter per setting and sends
+a fault's knob values to the sim; the sim node declares one parameter per knob and the physics
+applies it (ReacherPhysics.set_knob); the benchmark runs each one-effect fault as a condition.
+Adding a fault over the existing knobs is a new EFFECTS / FAULTS entry here; a fault that needs a
+new knob adds it to KNOBS here and its setter to ReacherPhysics. A bad setting is refused with the
+same readable reason everywhere.
 """
 from __future__ import annotations
 
+import array
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from numbers import Integral, Real
+from typing import Any
 
 import numpy as np
 
 from sim_bridge.arm import JOINT_LIMITS, JOINT_NAMES, N_ACTUATORS
 
-FAULT_NAMES = ("none", "actuator_damage", "reduced_rom", "actuator_damage+reduced_rom")
 
 
 class FaultError(ValueError):
@@ -61,6 +66,110 @@ def validate_joint_range(joint: str, values: Sequence[float] | None) -> tuple[fl
 
 
 @dataclass(frozen=True)
+class Knob:
+    """An arm setting a fault changes: a sim node parameter of the same name, a list of floats."""
+
+    name: str
+    neutral: tuple[float, ...]  # the intact arm's value
+    description: str
+    constraints: str
+    check: Callable[[Sequence[float]], object]  # FaultError with the reason when a value cannot be set
+
+
+def _own_range_text(joint: str) -> str:
+    own = JOINT_LIMITS[joint]
+    return "unlimited" if own is None else f"[{own[0]}, {own[1]}]"
+
+
+KNOBS: dict[str, Knob] = {knob.name: knob for knob in (
+    Knob("actuator_scale", (1.0,) * N_ACTUATORS, "gain scale per actuator (actuator damage fault), 1.0 = undamaged",
+         f"{N_ACTUATORS} values, each in (0, 1]", validate_actuator_scale),
+    *(Knob(f"joint_range.{joint}", tuple(JOINT_LIMITS[joint] or ()),
+           f"range of {joint} in rad (reduced range of motion fault); empty = its own range ({_own_range_text(joint)})",
+           "[] or [lo, hi] with lo < hi" + ("" if JOINT_LIMITS[joint] is None else f" inside {_own_range_text(joint)}"),
+           lambda values, joint=joint: validate_joint_range(joint, values))
+      for joint in JOINT_NAMES),
+)}
+
+
+@dataclass(frozen=True)
+class Setting:
+    """A setting of an effect: the fault injector's parameter `<effect>.<name>`, held in FaultSpec.<field>."""
+
+    name: str
+    field: str
+    description: str
+    constraints: str
+    unit_interval: bool = False  # a float in (0, 1]: the ROS descriptor gets that range
+
+
+@dataclass(frozen=True)
+class Effect:
+    """One way to break the arm: its settings, their check and the knob values it sets."""
+
+    name: str
+    settings: tuple[Setting, ...]
+    check: Callable[[FaultSpec, int], None]  # FaultError with the reason if a setting is invalid
+    knobs: Callable[[FaultSpec], dict[str, list[float]]]  # the knobs it changes, with their values
+
+    def parameter(self, setting: Setting) -> str:
+        return f"{self.name}.{setting.name}"
+
+
+def _check_actuator_damage(spec: FaultSpec, n_actuators: int) -> None:
+    if not _finite_real(spec.scale) or not 0.0 < spec.scale <= 1.0:
+        raise FaultError(f"actuator_damage.scale = {spec.scale!r} is outside (0, 1]")
+    actuators = spec.actuators if isinstance(spec.actuators, tuple) else ()
+    if not actuators:
+        raise FaultError("actuator_damage.actuators is empty; give at least one actuator index")
+    for index in actuators:
+        if not isinstance(index, Integral) or isinstance(index, bool) or not 0 <= index < n_actuators:
+            raise FaultError(f"actuator_damage.actuators: {index!r} is not an actuator index in 0..{n_actuators - 1}")
+    if len(set(actuators)) != len(actuators):
+        raise FaultError(f"actuator_damage.actuators has duplicates: {list(actuators)}")
+
+
+def _check_reduced_rom(spec: FaultSpec, n_actuators: int) -> None:
+    if not isinstance(spec.joint_range, tuple) or not spec.joint_range:
+        raise FaultError("reduced_rom.range is empty; give [lo, hi]")
+    validate_joint_range(spec.joint, spec.joint_range)
+
+
+EFFECTS: dict[str, Effect] = {effect.name: effect for effect in (
+    Effect(
+        "actuator_damage",
+        (Setting("scale", "scale", "gain factor of each damaged actuator (joint torque x scale)", "in (0, 1]",
+                 unit_interval=True),
+         Setting("actuators", "actuators", "indices of the damaged actuators",
+                 f"distinct indices in 0..{N_ACTUATORS - 1}, at least one")),
+        _check_actuator_damage,
+        lambda spec: {"actuator_scale": [float(spec.scale) if index in spec.actuators else 1.0
+                                         for index in range(N_ACTUATORS)]},
+    ),
+    Effect(
+        "reduced_rom",
+        (Setting("joint", "joint", "joint whose range of motion is reduced", " | ".join(JOINT_NAMES)),
+         Setting("range", "joint_range", "reduced range [lo, hi] of reduced_rom.joint in rad",
+                 "lo < hi, inside the joint's own range")),
+        _check_reduced_rom,
+        lambda spec: {f"joint_range.{spec.joint}": [float(value) for value in spec.joint_range]},
+    ),
+)}
+
+# Each fault: the effects it combines ("none": the intact arm).
+FAULTS: dict[str, tuple[str, ...]] = {
+    "none": (),
+    "actuator_damage": ("actuator_damage",),
+    "reduced_rom": ("reduced_rom",),
+    "actuator_damage+reduced_rom": ("actuator_damage", "reduced_rom"),
+}
+FAULT_NAMES: tuple[str, ...] = tuple(FAULTS)
+# The injector's parameters: `fault`, then every effect's settings, each with its FaultSpec field.
+FAULT_PARAMETERS: dict[str, str] = {"fault": "name", **{
+    effect.parameter(setting): setting.field for effect in EFFECTS.values() for setting in effect.settings}}
+
+
+@dataclass(frozen=True)
 class FaultSpec:
     """A fault and all its settings; every setting is checked by validate(), whichever fault is active,
     so a bad setting is refused when it is set rather than later when its fault is switched on."""
@@ -75,48 +184,49 @@ class FaultSpec:
         # Lists and arrays (as ROS parameters arrive) become tuples, so the spec stays hashable.
         for field in ("actuators", "joint_range"):
             value = getattr(self, field)
-            if isinstance(value, (list, np.ndarray)):
+            if isinstance(value, (list, array.array, np.ndarray)):
                 object.__setattr__(self, field, tuple(value.tolist() if isinstance(value, np.ndarray) else value))
 
-    @property
-    def damages_actuators(self) -> bool:
-        return self.name in ("actuator_damage", "actuator_damage+reduced_rom")
+    @classmethod
+    def from_parameters(cls, values: Mapping[str, Any]) -> FaultSpec:
+        """The spec of fault injector parameter values (FAULT_PARAMETERS names; missing ones keep defaults)."""
+        return cls(**{FAULT_PARAMETERS[name]: value for name, value in values.items() if name in FAULT_PARAMETERS})
 
     @property
-    def reduces_rom(self) -> bool:
-        return self.name in ("reduced_rom", "actuator_damage+reduced_rom")
+    def effects(self) -> tuple[Effect, ...]:
+        return tuple(EFFECTS[name] for name in FAULTS.get(self.name, ()))
 
     def validate(self, n_actuators: int = N_ACTUATORS) -> None:
         """Raise FaultError with the reason if the name or any setting is invalid."""
-        if self.name not in FAULT_NAMES:
+        if self.name not in FAULTS:
             raise FaultError(f"unknown fault {self.name!r}; valid faults: {', '.join(FAULT_NAMES)}")
-        if not _finite_real(self.scale) or not 0.0 < self.scale <= 1.0:
-            raise FaultError(f"actuator_damage.scale = {self.scale!r} is outside (0, 1]")
-        actuators = self.actuators if isinstance(self.actuators, tuple) else ()
-        if not actuators:
-            raise FaultError("actuator_damage.actuators is empty; give at least one actuator index")
-        for index in actuators:
-            if not isinstance(index, Integral) or isinstance(index, bool) or not 0 <= index < n_actuators:
-                raise FaultError(
-                    f"actuator_damage.actuators: {index!r} is not an actuator index in 0..{n_actuators - 1}"
-                )
-        if len(set(actuators)) != len(actuators):
-            raise FaultError(f"actuator_damage.actuators has duplicates: {list(actuators)}")
-        if not isinstance(self.joint_range, tuple) or not self.joint_range:
-            raise FaultError("reduced_rom.range is empty; give [lo, hi]")
-        validate_joint_range(self.joint, self.joint_range)
+        for effect in EFFECTS.values():
+            effect.check(self, n_actuators)
+
+    def settings(self) -> dict[str, Any]:
+        """The settings that matter for this fault, under their parameter names."""
+        self.validate()
+        values: dict[str, Any] = {}
+        for effect in self.effects:
+            for setting in effect.settings:
+                value = getattr(self, setting.field)
+                values[effect.parameter(setting)] = list(value) if isinstance(value, tuple) else value
+        return values
+
+    def knob_values(self) -> dict[str, list[float]]:
+        """Every knob's value under this fault: the intact arm's, changed by the fault's effects."""
+        self.validate()
+        values = {name: list(knob.neutral) for name, knob in KNOBS.items()}
+        for effect in self.effects:
+            values.update(effect.knobs(self))
+        return values
 
     def actuator_scales(self, n_actuators: int = N_ACTUATORS) -> tuple[float, ...]:
         """Gain scale per actuator under this fault (1.0 where undamaged)."""
         self.validate(n_actuators)
-        damaged = self.actuators if self.damages_actuators else ()
-        return tuple(float(self.scale) if index in damaged else 1.0 for index in range(n_actuators))
+        return tuple(self.knob_values()["actuator_scale"])
 
     def joint_ranges(self) -> dict[str, tuple[float, float] | None]:
         """Range per arm joint under this fault; None means the joint's own range (joint0: unlimited)."""
-        self.validate()
-        ranges: dict[str, tuple[float, float] | None] = dict.fromkeys(JOINT_NAMES)
-        if self.reduces_rom:
-            ranges[self.joint] = (float(self.joint_range[0]), float(self.joint_range[1]))
-        return ranges
-
+        return {joint: validate_joint_range(joint, self.knob_values()[f"joint_range.{joint}"])
+                for joint in JOINT_NAMES}

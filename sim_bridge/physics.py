@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium.utils import seeding
 
 from sim_bridge.arm import CONTROL_PERIOD, FRAME_SKIP, JOINT_LIMITS, JOINT_NAMES, N_ACTUATORS, TIMESTEP
-from sim_bridge.faults import FaultSpec, validate_actuator_scale, validate_joint_range
+from sim_bridge.faults import KNOBS, FaultSpec, validate_actuator_scale, validate_joint_range
 from winflow_common.validation import finite_vector
 
 MODEL_PATH = Path(gymnasium.envs.mujoco.__file__).resolve().parent / "assets" / "reacher.xml"
@@ -183,12 +183,26 @@ class ReacherPhysics:
         if self._clamp_into_range(joint):
             mujoco.mj_forward(self._model, self._data)
 
+    def set_knob(self, name: str, value: Sequence[float]) -> None:
+        """Set one of faults.KNOBS (the sim node's parameter of that name) on the live model."""
+        if name == "actuator_scale":
+            self.set_actuator_scale(value)
+        elif name.startswith("joint_range.") and name in KNOBS:
+            self.set_joint_range(name.removeprefix("joint_range."), list(value) or None)
+        else:
+            raise ValueError(f"unknown knob {name!r}; knobs: {', '.join(KNOBS)}")
+
+    def knob_values(self) -> dict[str, list[float]]:
+        """Every knob's current value, as set_knob takes it (a joint's own range written out)."""
+        values = {"actuator_scale": list(self._actuator_scales)}
+        for joint, joint_range in self._joint_ranges.items():
+            values[f"joint_range.{joint}"] = list(joint_range or JOINT_LIMITS[joint] or ())
+        return values
+
     def apply_fault(self, spec: FaultSpec) -> None:
         """Put the model in the state of this fault (FaultSpec('none') clears every fault)."""
-        spec.validate(self.n_actuators)
-        self.set_actuator_scale(spec.actuator_scales(self.n_actuators))
-        for joint, joint_range in spec.joint_ranges().items():
-            self.set_joint_range(joint, joint_range)
+        for name, value in spec.knob_values().items():
+            self.set_knob(name, value)
 
     def _clamp_into_range(self, joint: str) -> bool:
         """Move a joint outside its current range into it; True if qpos changed (mj_forward is then due).

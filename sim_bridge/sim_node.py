@@ -23,8 +23,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-from sim_bridge.arm import JOINT_LIMITS, JOINT_NAMES
-from sim_bridge.faults import validate_actuator_scale, validate_joint_range
+from sim_bridge.arm import JOINT_NAMES
+from sim_bridge.faults import KNOBS
 from sim_bridge.physics import ArmState, ReacherPhysics, validate_action
 from winflow_common.node_main import InvalidParameterError, spin_node
 
@@ -33,10 +33,6 @@ MODES = ("lockstep", "realtime")
 WORLD_FRAME = "world"
 DIAGNOSTICS_PERIOD = 1.0  # s (wall)
 DROP_WARNING_PERIOD = 2.0  # s (wall) between two warnings about dropped commands
-
-
-def _range_parameter(name: str) -> str:
-    return f"joint_range.{name}"
 
 
 def _stamp(sim_time: float) -> Time:
@@ -52,7 +48,7 @@ class ReacherSimNode(Node):
         super().__init__(NODE_NAME, parameter_overrides=[Parameter("use_sim_time", value=False)])
         self._declare_parameters()
         self._physics = ReacherPhysics(seed=self._param("seed"))
-        self._apply_fault_parameters(self._physics_parameter_names())
+        self._apply_fault_parameters(list(KNOBS))
         self._pending_seed: int | None = None
         self._paused = False
         self._action = np.zeros(self._physics.n_actuators)
@@ -116,31 +112,19 @@ class ReacherSimNode(Node):
         self.declare_parameter("republish_period", 0.5, descriptor(
             "lockstep mode heartbeat: while no command arrives the current state is re-published (same stamp) "
             "about this often, in wall seconds", floats=(0.01, 60.0)))
-        self.declare_parameter("actuator_scale", [1.0] * ReacherPhysics.n_actuators, descriptor(
-            "gain scale per actuator (actuator damage fault), 1.0 = undamaged",
-            constraints=f"{ReacherPhysics.n_actuators} values, each in (0, 1]"))
-        for joint in JOINT_NAMES:
-            own = JOINT_LIMITS[joint]
-            own_text = "unlimited" if own is None else f"[{own[0]}, {own[1]}]"
-            joint_descriptor = descriptor(
-                f"range of {joint} in rad (reduced range of motion fault); empty = its own range ({own_text})",
-                constraints="[] or [lo, hi] with lo < hi" + ("" if own is None else f" inside {own_text}"))
-            name = _range_parameter(joint)
-            if own is None:
-                # An empty default would be typed as a byte array; declare the type, then set [].
-                declared = self.declare_parameter(name, Parameter.Type.DOUBLE_ARRAY, joint_descriptor)
-                if declared.type_ == Parameter.Type.NOT_SET:
-                    self.set_parameters([Parameter(name, Parameter.Type.DOUBLE_ARRAY, [])])
-            else:
-                self.declare_parameter(name, list(own), joint_descriptor)
+        for knob in KNOBS.values():  # the fault knobs of the arm, one parameter each
+            knob_descriptor = descriptor(knob.description, constraints=knob.constraints)
+            if knob.neutral:
+                self.declare_parameter(knob.name, list(knob.neutral), knob_descriptor)
+                continue
+            # An empty default would be typed as a byte array; declare the type, then set [].
+            declared = self.declare_parameter(knob.name, Parameter.Type.DOUBLE_ARRAY, knob_descriptor)
+            if declared.type_ == Parameter.Type.NOT_SET:
+                self.set_parameters([Parameter(knob.name, Parameter.Type.DOUBLE_ARRAY, [])])
         # Start-up values (parameter file, command line) pass the same checks as runtime sets.
-        checked = self._validate_parameters(self.get_parameters(["mode", *self._physics_parameter_names()]))
+        checked = self._validate_parameters(self.get_parameters(["mode", *KNOBS]))
         if not checked.successful:
             raise InvalidParameterError(checked.reason)
-
-    @staticmethod
-    def _physics_parameter_names() -> list[str]:
-        return ["actuator_scale", *(_range_parameter(joint) for joint in JOINT_NAMES)]
 
     def _param(self, name: str):
         return self.get_parameter(name).value
@@ -153,10 +137,8 @@ class ReacherSimNode(Node):
                     raise ValueError("reacher_sim is the clock source (/clock); use_sim_time must stay false")
                 if parameter.name == "mode" and parameter.value not in MODES:
                     raise ValueError(f"mode {parameter.value!r} is not one of {', '.join(MODES)}")
-                if parameter.name == "actuator_scale":
-                    validate_actuator_scale(list(parameter.value), ReacherPhysics.n_actuators)
-                if parameter.name.startswith("joint_range."):
-                    validate_joint_range(parameter.name.removeprefix("joint_range."), list(parameter.value))
+                if parameter.name in KNOBS:
+                    KNOBS[parameter.name].check(list(parameter.value))
             except ValueError as error:  # FaultError is a ValueError
                 return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
@@ -164,7 +146,7 @@ class ReacherSimNode(Node):
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         """Post-set: the values are validated and stored; hand them to the physics and the timers."""
         names = {parameter.name for parameter in parameters}
-        self._apply_fault_parameters([name for name in self._physics_parameter_names() if name in names])
+        self._apply_fault_parameters([name for name in KNOBS if name in names])
         if "seed" in names:
             self._pending_seed = self._param("seed")
         if names & {"mode", "rate_hz", "republish_period"}:
@@ -172,11 +154,7 @@ class ReacherSimNode(Node):
 
     def _apply_fault_parameters(self, names: list[str]) -> None:
         for name in names:
-            value = list(self._param(name))
-            if name == "actuator_scale":
-                self._physics.set_actuator_scale(value)
-            else:
-                self._physics.set_joint_range(name.removeprefix("joint_range."), value or None)
+            self._physics.set_knob(name, list(self._param(name)))
 
     def _configure_timers(self) -> None:
         for timer in (self._step_timer, self._heartbeat_timer):
@@ -272,10 +250,8 @@ class ReacherSimNode(Node):
     def _publish_diagnostics(self) -> None:
         new_drops = self._dropped - self._dropped_at_last_diagnostics
         self._dropped_at_last_diagnostics = self._dropped
-        scales = self._physics.actuator_scales
-        ranges = self._physics.joint_ranges
-        fault_active = any(s != 1.0 for s in scales) or any(
-            r not in (None, JOINT_LIMITS[j]) for j, r in ranges.items())
+        knob_values = self._physics.knob_values()
+        fault_active = any(value != list(KNOBS[name].neutral) for name, value in knob_values.items())
         mode = self._param("mode")
         problems = []
         if new_drops:
@@ -300,8 +276,7 @@ class ReacherSimNode(Node):
             "ignored_while_paused": str(self._ignored_while_paused),
             "watchdog_engaged": str(self._watchdog_engaged).lower(),
             "fault_active": str(fault_active).lower(),
-            "actuator_scale": json.dumps(list(scales)),
-            **{_range_parameter(j): json.dumps(None if r is None else list(r)) for j, r in ranges.items()},
+            **{name: json.dumps(value) for name, value in knob_values.items()},
         }
         status.values = [KeyValue(key=key, value=value) for key, value in values.items()]
         array = DiagnosticArray(status=[status])

@@ -21,44 +21,17 @@ from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
-from sim_bridge.arm import CONTROL_PERIOD, JOINT_LIMITS, N_ACTUATORS
-from sim_bridge.faults import FAULT_NAMES, FaultError, FaultSpec
-from winflow_ros.fault_schedule import ENTRY_FORMAT, FaultSchedule, ScheduledSwitch, parse_schedule
+from sim_bridge.arm import CONTROL_PERIOD, N_ACTUATORS
+from sim_bridge.faults import EFFECTS, FAULT_NAMES, FAULT_PARAMETERS, FaultError, FaultSpec
 from winflow_common.node_main import spin_node
+from winflow_ros.fault_schedule import ENTRY_FORMAT, FaultSchedule, ScheduledSwitch, parse_schedule
 
 NODE_NAME = "fault_injector"
-FAULT_PARAMETERS = {  # parameter name -> FaultSpec field
-    "fault": "name",
-    "actuator_damage.scale": "scale",
-    "actuator_damage.actuators": "actuators",
-    "reduced_rom.joint": "joint",
-    "reduced_rom.range": "joint_range",
-}
 FAULT_EVENTS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SYNC_PERIOD = 0.5  # s (wall): how often a fault the sim has not confirmed yet is retried
 APPLY_TIMEOUT = 5.0  # s (wall): a request the sim has not answered by then is abandoned and retried
 WAITING_WARNING_PERIOD = 30.0  # s (wall): a sim absent this long is worth a warning (it may still be starting)
-
-
-def sim_parameter_values(spec: FaultSpec) -> dict[str, list[float]]:
-    """The sim node parameters that put the arm in the state of `spec` (joint's own range written out)."""
-    values = {"actuator_scale": list(spec.actuator_scales(N_ACTUATORS))}
-    for joint, joint_range in spec.joint_ranges().items():
-        values[f"joint_range.{joint}"] = list(joint_range or JOINT_LIMITS[joint] or ())
-    return values
-
-
-def fault_settings(spec: FaultSpec) -> dict[str, object]:
-    """The settings that matter for the active fault, under their parameter names."""
-    settings: dict[str, object] = {}
-    if spec.damages_actuators:
-        settings["actuator_damage.scale"] = spec.scale
-        settings["actuator_damage.actuators"] = list(spec.actuators)
-    if spec.reduces_rom:
-        settings["reduced_rom.joint"] = spec.joint
-        settings["reduced_rom.range"] = list(spec.joint_range)
-    return settings
 
 
 def _schedule_switches(schedule: Sequence[str]) -> tuple[ScheduledSwitch, ...]:
@@ -68,7 +41,7 @@ def _schedule_switches(schedule: Sequence[str]) -> tuple[ScheduledSwitch, ...]:
 
 def _same_switch(spec: FaultSpec, other: FaultSpec | None) -> bool:
     """Equal as the arm sees them: a setting of an inactive fault does not make another switch."""
-    return other is not None and (spec.name, fault_settings(spec)) == (other.name, fault_settings(other))
+    return other is not None and (spec.name, spec.settings()) == (other.name, other.settings())
 
 
 class FaultInjectorNode(Node):
@@ -106,15 +79,13 @@ class FaultInjectorNode(Node):
         defaults = FaultSpec()
         self.declare_parameter("fault", defaults.name, descriptor(
             "the fault the arm should have", " | ".join(FAULT_NAMES)))
-        self.declare_parameter("actuator_damage.scale", defaults.scale, descriptor(
-            "gain factor of each damaged actuator (joint torque x scale)", "in (0, 1]",
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)]))
-        self.declare_parameter("actuator_damage.actuators", list(defaults.actuators), descriptor(
-            "indices of the damaged actuators", f"distinct indices in 0..{N_ACTUATORS - 1}, at least one"))
-        self.declare_parameter("reduced_rom.joint", defaults.joint, descriptor(
-            "joint whose range of motion is reduced", " | ".join(JOINT_LIMITS)))
-        self.declare_parameter("reduced_rom.range", list(defaults.joint_range), descriptor(
-            "reduced range [lo, hi] of reduced_rom.joint in rad", "lo < hi, inside the joint's own range"))
+        for effect in EFFECTS.values():  # one parameter per setting of each effect in the fault catalogue
+            for setting in effect.settings:
+                default = getattr(defaults, setting.field)
+                ranges = {"floating_point_range": [FloatingPointRange(from_value=0.0, to_value=1.0)]
+                          } if setting.unit_interval else {}
+                self.declare_parameter(effect.parameter(setting), list(default) if isinstance(default, tuple) else default,
+                                       descriptor(setting.description, setting.constraints, **ranges))
         self.declare_parameter("sim_node", "reacher_sim", descriptor(
             "name of the sim node whose parameters carry the fault (relative names follow the namespace)",
             read_only=True))
@@ -128,11 +99,8 @@ class FaultInjectorNode(Node):
 
     def _fault_spec(self, updates: dict[str, object]) -> FaultSpec:
         """The FaultSpec of the current parameters with `updates` (name -> value) laid over them."""
-        fields = {}
-        for name, field in FAULT_PARAMETERS.items():
-            value = updates[name] if name in updates else self.get_parameter(name).value
-            fields[field] = tuple(value) if field in ("actuators", "joint_range") else value
-        return FaultSpec(**fields)
+        return FaultSpec.from_parameters(
+            {name: updates[name] if name in updates else self.get_parameter(name).value for name in FAULT_PARAMETERS})
 
     def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         """On-set: the fault with these values must be valid, and so must a new schedule; else nothing changes."""
@@ -210,7 +178,7 @@ class FaultInjectorNode(Node):
             self.get_logger().info(f"sim found at sim time {self._sim_time:.3f} s")
         request = SetParametersAtomically.Request(parameters=[
             Parameter(name, Parameter.Type.DOUBLE_ARRAY, value).to_parameter_msg()
-            for name, value in sim_parameter_values(self._desired).items()
+            for name, value in self._desired.knob_values().items()
         ])
         future = self._client.call_async(request)
         self._in_flight = (self._desired, self._desired_source, time.monotonic(), future)
@@ -234,14 +202,14 @@ class FaultInjectorNode(Node):
         sim_time = self._sim_time
         event = {
             "fault": spec.name,
-            "settings": fault_settings(spec),
+            "settings": spec.settings(),
             "sim_time": sim_time,
             # The sim's clock in control periods (resets advance it too): what `step=n` schedule entries
             # count. Not the policy's env steps, which reports use as the fault step.
             "sim_step": round(sim_time / CONTROL_PERIOD),
             "wall_time": time.time(),
             "source": source,
-            "sim_parameters": sim_parameter_values(spec),
+            "sim_parameters": spec.knob_values(),
         }
         self._events_pub.publish(String(data=json.dumps(event)))
         self.get_logger().info(f"fault {spec.name!r} applied at sim time {sim_time:.3f} s")

@@ -53,6 +53,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from sim_bridge.faults import FAULTS
 from winflow_ros import task
 from winflow_ros.analysis import SAMPLED_EPISODES
 from winflow_ros.benchmark import metrics
@@ -65,7 +66,8 @@ FLOWNET_METHODS: tuple[str, ...] = VARIANTS
 SB3_ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO, "ddpg": DDPG}
 SB3_METHODS: tuple[str, ...] = tuple(SB3_ALGORITHMS)
 METHODS: tuple[str, ...] = FLOWNET_METHODS + SB3_METHODS
-CONDITION_FAULTS = {"normal": "none", "actuator_damage": "actuator_damage", "reduced_rom": "reduced_rom"}
+# The normal arm, and each one-effect fault of the catalogue (the paper's two).
+CONDITION_FAULTS = {"normal": "none", **{name: name for name, effects in FAULTS.items() if len(effects) == 1}}
 CONDITIONS: tuple[str, ...] = tuple(CONDITION_FAULTS)
 EPISODE_STEPS = task.EPISODE_STEPS
 DEFAULT_EVAL_EPISODES = 10
