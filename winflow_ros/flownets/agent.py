@@ -31,7 +31,7 @@ import torch
 
 from winflow_ros.flownets import checkpoint
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
-from winflow_ros.flownets.config import RUNTIME_FIELDS, WINFlowNetsConfig
+from winflow_ros.flownets.config import RUNTIME_FIELDS, VARIANT_TABLE, WINFlowNetsConfig
 from winflow_ros.flownets.losses import (
     FlowBatch, flow_matching_loss, flow_reward, retrieval_loss, soft_flow_matching_loss,
 )
@@ -148,17 +148,16 @@ class WINFlowNetsAgent:
         self._replay_rng = np.random.default_rng(replay_seed)
 
         self._flow_buffer = EpisodeReplayBuffer(config.buffer_capacity, state_dim, action_dim)
-        separate = config.variant in ("cflownets", "winflownets_v2")
+        self._variant = VARIANT_TABLE[config.variant]
         self._retrieval_buffer = (
-            EpisodeReplayBuffer(config.buffer_capacity, state_dim, action_dim) if separate else self._flow_buffer
+            EpisodeReplayBuffer(config.buffer_capacity, state_dim, action_dim)
+            if self._variant.separate_retrieval_buffer else self._flow_buffer
         )
-        if config.variant == "cflownets":
-            self._phase = "pretrain"
-        elif config.variant == "winflownets_v1" or config.warmup_steps == 0:
+        self._phase = self._variant.first_phase
+        if self._phase == "warmup" and config.warmup_steps == 0:
             self._phase = "dual"
+        if self._phase == "dual":
             self._set_retrieval_lr(config.retrieval_lr)
-        else:
-            self._phase = "warmup"
         self._retrieval_frozen = False
         self._training = True
         self._episode_ended = False  # an episode_end transition arrived; end_episode() is due
@@ -256,7 +255,7 @@ class WINFlowNetsAgent:
     # ----------------------------------------------------------------- experience
     def _collecting_buffer(self) -> EpisodeReplayBuffer:
         """Where this phase's transitions go."""
-        if self._phase == "pretrain" or (self._phase == "warmup" and self.config.variant == "winflownets_v2"):
+        if self._phase == "pretrain" or (self._phase == "warmup" and self._variant.warmup_feeds_retrieval_only):
             return self._retrieval_buffer
         return self._flow_buffer
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,26 @@ RUNTIME_FIELDS = frozenset({
     "flow_beta", "discount", "target_update_rate", "control_cost", "flow_batch", "flow_batch_size", "inflow_edges",
     "outflow_actions", "outflow_local_actions", "outflow_local_width",
 })
-VARIANTS = ("winflownets", "cflownets", "winflownets_v1", "winflownets_v2")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """What sets a variant apart (docs/learning.md, "Variants"); the agent reads nothing else of its name."""
+
+    first_phase: str  # "warmup" (uniform actions, G alone), "dual" (F and G from the first step) or "pretrain"
+    separate_retrieval_buffer: bool  # G trains from a buffer of its own, not F's
+    warmup_feeds_retrieval_only: bool  # warm-up transitions go to G's buffer (and the dual ones to F's)
+    description: str
+
+
+VARIANT_TABLE: dict[str, Variant] = {
+    "winflownets": Variant("warmup", False, False, "warm-up, then F and G train together from one shared buffer"),
+    "cflownets": Variant("pretrain", True, False,
+                         "G pretrained on a data set of its own, then frozen; F trains from its own buffer"),
+    "winflownets_v1": Variant("dual", False, False, "no warm-up: F and G train together from the first step"),
+    "winflownets_v2": Variant("warmup", True, True, "G trains on the warm-up buffer only, F on the dual-phase one"),
+}
+VARIANTS = tuple(VARIANT_TABLE)
 FLOW_REWARDS = ("exp_return", "sparse_terminal", "exp_dense")
 FLOW_BATCHES = ("transitions", "episodes")
 INFLOW_EDGES = ("retrieved", "observed", "per_edge")
