@@ -4,7 +4,8 @@ Real MuJoCo, real WINFlowNets and SB3 training at tiny budgets.
 """
 import pytest
 
-from winflow_ros.benchmark.runs import RunSpec, execute_chain, execute_run, flownets_spec_config
+from winflow_ros.benchmark.runs import execute_chain, execute_run
+from winflow_ros.benchmark.spec import RunSpec, flownets_spec_config
 from winflow_ros.flownets import WINFlowNetsConfig
 
 NORMAL_STEPS, FAULT_STEPS, EVAL_EVERY = 200, 100, 50

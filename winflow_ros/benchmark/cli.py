@@ -21,7 +21,7 @@ import yaml
 from winflow_ros.benchmark import metrics
 from winflow_ros.benchmark.report import ReportError, write_report
 from winflow_ros.benchmark.results import ResultStore
-from winflow_ros.benchmark.runs import (
+from winflow_ros.benchmark.spec import (
     CONDITIONS, DEFAULT_EVAL_EPISODES, DEFAULT_EVAL_SEED, FLOWNET_METHODS, METHODS, RunSpec, flownets_spec_config,
 )
 from winflow_ros.benchmark.sweep import SweepError, run_sweep, validate_ray_address

@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 
 from winflow_ros.gym_env import make_env  # noqa: E402
 from winflow_ros.benchmark import metrics  # noqa: E402
-from winflow_ros.benchmark.runs import CONDITION_FAULTS  # noqa: E402
+from winflow_ros.benchmark.spec import CONDITION_FAULTS  # noqa: E402
 from winflow_ros.flownets.trainer import UniformRandomPolicy, ZeroTorquePolicy, evaluate  # noqa: E402
 from winflow_ros.benchmark.results import ResultStore, StoredRun, atomic_write_bytes, atomic_write_text, phase_curve  # noqa: E402
 

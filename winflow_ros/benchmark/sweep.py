@@ -25,7 +25,8 @@ from typing import Any
 
 from winflow_ros.benchmark import metrics
 from winflow_ros.benchmark.results import ResultStore, build_summary
-from winflow_ros.benchmark.runs import RunSpec, execute_chain
+from winflow_ros.benchmark.runs import execute_chain
+from winflow_ros.benchmark.spec import RunSpec
 
 # Rough training cost per env step on one core of the 2-core development machine (ms), only to
 # start the longest runs first, so that the pool does not end with one long run on one core.

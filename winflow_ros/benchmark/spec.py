@@ -1,0 +1,148 @@
+"""What a benchmark run is: its spec (method, condition, seed, budgets, evaluation) and its phases.
+
+A run has one or two phases. `normal`: train on the intact arm for `normal_steps` env steps. A fault
+condition (the paper's protocol) trains exactly that normal phase first, then switches the training
+env and the evaluation env to the fault and keeps training the same learner - networks, optimisers
+and replay buffer carried over - for `fault_steps` more env steps.
+
+Step counting: `step` counts every training env step of the run (both phases); `phase_step` counts
+from the start of the record's phase, so for a fault phase it is the number of env steps since the
+switch. Each phase is evaluated at phase_step 0 (for the fault phase: the carried-over policy on the
+broken arm before any fault training) and after every `eval_every` env steps. Metrics of a fault
+condition use the fault phase only, on its phase_step axis.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sim_bridge.faults import FAULTS
+from winflow_ros import task
+from winflow_ros.flownets import VARIANTS, WINFlowNetsConfig
+
+FLOWNET_METHODS: tuple[str, ...] = VARIANTS
+SB3_METHODS: tuple[str, ...] = ("sac", "ppo", "ddpg")
+METHODS: tuple[str, ...] = FLOWNET_METHODS + SB3_METHODS
+# The normal arm, and each one-effect fault of the catalogue (the paper's two).
+CONDITION_FAULTS = {"normal": "none", **{name: name for name, effects in FAULTS.items() if len(effects) == 1}}
+CONDITIONS: tuple[str, ...] = tuple(CONDITION_FAULTS)
+EPISODE_STEPS = task.EPISODE_STEPS
+DEFAULT_EVAL_EPISODES = 10
+DEFAULT_EVAL_SEED = 1_000_000  # eval episode i resets with eval_seed + i: the same 10 targets for every run
+
+
+@dataclass(frozen=True)
+class Phase:
+    """A stretch of training under one fault: env steps [start, end) of the run."""
+
+    name: str   # "normal" or "fault"
+    fault: str  # sim_bridge fault name
+    start: int
+    end: int
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that determines a run's results (and nothing that does not)."""
+
+    method: str
+    condition: str
+    seed: int
+    normal_steps: int
+    fault_steps: int  # 0 for the normal condition
+    eval_every: int
+    eval_episodes: int = DEFAULT_EVAL_EPISODES
+    eval_seed: int = DEFAULT_EVAL_SEED
+    flownets_config: dict[str, Any] | None = None  # the full WINFlowNetsConfig of a flow method, else None
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; valid methods: {', '.join(METHODS)}")
+        if self.condition not in CONDITIONS:
+            raise ValueError(f"unknown condition {self.condition!r}; valid conditions: {', '.join(CONDITIONS)}")
+        for name in ("seed", "normal_steps", "fault_steps", "eval_every", "eval_episodes", "eval_seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+        if self.eval_every < EPISODE_STEPS or self.eval_every % EPISODE_STEPS:
+            raise ValueError(
+                f"eval_every must be a positive multiple of the episode length {EPISODE_STEPS}, got {self.eval_every}"
+            )
+        if self.eval_episodes < 1:
+            raise ValueError(f"eval_episodes must be at least 1, got {self.eval_episodes}")
+        budgets = [("normal_steps", self.normal_steps)]
+        if self.condition == "normal":
+            if self.fault_steps != 0:
+                raise ValueError(f"the normal condition has no fault phase: fault_steps must be 0, got {self.fault_steps}")
+        else:
+            budgets.append(("fault_steps", self.fault_steps))
+        for name, value in budgets:
+            if value < self.eval_every or value % self.eval_every:
+                raise ValueError(f"{name} must be a positive multiple of eval_every ({self.eval_every}), got {value}")
+        if (self.method in FLOWNET_METHODS) != (self.flownets_config is not None):
+            raise ValueError(f"flownets_config is required for flow methods and only for them (method {self.method!r})")
+        if self.flownets_config is not None:
+            config = WINFlowNetsConfig.from_dict(self.flownets_config)
+            if config.variant != self.method or config.seed != self.seed:
+                raise ValueError(
+                    f"flownets_config has variant={config.variant!r}, seed={config.seed}; "
+                    f"the run is {self.method!r} with seed {self.seed}"
+                )
+            if config.variant in ("winflownets", "winflownets_v2") and config.warmup_steps >= self.normal_steps:
+                raise ValueError(
+                    f"{self.method}'s warm-up ({config.warmup_steps} env steps of uniform actions) does not end "
+                    f"before the normal phase's {self.normal_steps} steps, so F would never act or be measured; "
+                    "give more --steps or a shorter warm-up (--flownets-set warmup_steps=N)"
+                )
+
+    @property
+    def run_id(self) -> str:
+        return f"{self.method}__{self.condition}__s{self.seed}"
+
+    @property
+    def normal_phase_key(self) -> str:
+        """Equal for runs whose normal phase is the same: all of the spec but condition and fault_steps."""
+        shared = {key: value for key, value in self.to_dict().items() if key not in ("condition", "fault_steps")}
+        return json.dumps(shared, sort_keys=True)
+
+    @property
+    def total_steps(self) -> int:
+        return self.normal_steps + self.fault_steps
+
+    @property
+    def measured_phase(self) -> str:
+        """The phase whose curve the metrics describe."""
+        return "normal" if self.condition == "normal" else "fault"
+
+    def phases(self) -> tuple[Phase, ...]:
+        normal = Phase("normal", "none", 0, self.normal_steps)
+        if self.condition == "normal":
+            return (normal,)
+        return normal, Phase("fault", CONDITION_FAULTS[self.condition], self.normal_steps, self.total_steps)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> RunSpec:
+        known = {field.name for field in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown run spec field(s): {', '.join(unknown)}")
+        return cls(**values)
+
+
+def flownets_spec_config(base: WINFlowNetsConfig, method: str, seed: int) -> dict[str, Any]:
+    """The config dict a flow method's RunSpec carries: base with this run's variant and seed."""
+    return base.replace(variant=method, seed=seed).to_dict()
+
+
+def derived_seed(seed: int, step: int) -> int:
+    """A reset seed for the training env at an evaluation point, from the run seed and the step."""
+    return int(np.random.SeedSequence([seed, step]).generate_state(1)[0])
+
+
