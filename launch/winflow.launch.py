@@ -18,23 +18,25 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
+from winflow_common import graph
+
 
 def generate_launch_description() -> LaunchDescription:
     config = os.path.join(get_package_share_directory("winflow_ros"), "config")
     mode = LaunchConfiguration("mode")
-    recorder = Node(package="winflow_ros", executable="recorder", name="recorder", output="screen",
-                    parameters=[os.path.join(config, "recorder.yaml"),
-                                {"output": LaunchConfiguration("bag"), "storage": LaunchConfiguration("storage")}])
-    nodes = [
-        Node(package="winflow_ros", executable="sim_node", name="reacher_sim", output="screen",
-             parameters=[os.path.join(config, "sim.yaml"), {"mode": mode}]),
-        Node(package="winflow_ros", executable="fault_injector", name="fault_injector", output="screen",
-             parameters=[os.path.join(config, "fault_injector.yaml")]),
-        Node(package="winflow_ros", executable="policy_node", name="winflow_policy", output="screen",
-             parameters=[os.path.join(config, "policy.yaml"),
-                         {"mode": mode, "variant": LaunchConfiguration("variant"),
-                          "checkpoint_dir": LaunchConfiguration("checkpoint_dir"),
-                          "resume": ParameterValue(LaunchConfiguration("resume"), value_type=bool)}]),
+    # Per node: what this launch file sets beyond the node's parameter file (graph.NODES has the rest).
+    overrides = {
+        "recorder": {"output": LaunchConfiguration("bag"), "storage": LaunchConfiguration("storage")},
+        "sim": {"mode": mode},
+        "fault_injector": {},
+        "policy": {"mode": mode, "variant": LaunchConfiguration("variant"),
+                   "checkpoint_dir": LaunchConfiguration("checkpoint_dir"),
+                   "resume": ParameterValue(LaunchConfiguration("resume"), value_type=bool)},
+    }
+    recorder, *nodes = [
+        Node(package="winflow_ros", executable=spec.executable, name=spec.name, output="screen",
+             parameters=[os.path.join(config, spec.params_file), overrides[spec.key]])
+        for spec in graph.NODES
     ]
     return LaunchDescription([
         DeclareLaunchArgument("mode", default_value="lockstep", description="lockstep | realtime (sim and policy)"),

@@ -26,9 +26,11 @@ from std_srvs.srv import SetBool, Trigger
 from sim_bridge.arm import JOINT_NAMES
 from sim_bridge.faults import KNOBS
 from sim_bridge.physics import ArmState, ReacherPhysics, validate_action
+from winflow_common import graph
+from winflow_common.graph import qos
 from winflow_common.node_main import InvalidParameterError, spin_node
 
-NODE_NAME = "reacher_sim"
+NODE_NAME = graph.NODE["sim"].name
 MODES = ("lockstep", "realtime")
 WORLD_FRAME = "world"
 DIAGNOSTICS_PERIOD = 1.0  # s (wall)
@@ -63,13 +65,13 @@ class ReacherSimNode(Node):
         self._ignored_while_paused = 0
         self._published_since_heartbeat = False
 
-        self._clock_pub = self.create_publisher(Clock, "/clock", 10)
-        self._joint_pub = self.create_publisher(JointState, "joint_states", 10)
-        self._target_pub = self.create_publisher(PointStamped, "target", 10)
-        self._fingertip_pub = self.create_publisher(PointStamped, "fingertip", 10)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
+        self._clock_pub = self.create_publisher(Clock, graph.CLOCK.name, qos(graph.CLOCK))
+        self._joint_pub = self.create_publisher(JointState, graph.JOINT_STATES.name, qos(graph.JOINT_STATES))
+        self._target_pub = self.create_publisher(PointStamped, graph.TARGET.name, qos(graph.TARGET))
+        self._fingertip_pub = self.create_publisher(PointStamped, graph.FINGERTIP.name, qos(graph.FINGERTIP))
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, graph.DIAGNOSTICS.name, qos(graph.DIAGNOSTICS))
         self._last_messages = self._state_messages(self._physics.state())
-        self.create_subscription(Float64MultiArray, "joint_commands", self._on_command, 10)
+        self.create_subscription(Float64MultiArray, graph.JOINT_COMMANDS.name, self._on_command, qos(graph.JOINT_COMMANDS))
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(SetBool, "~/pause", self._on_pause)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
+from winflow_common.graph import call_service
 from winflow_common.processes import start_process_group, stop_process_group
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -221,10 +222,7 @@ class SimDriver:
 
     # -- services
     def call(self, client, request, timeout: float = 10.0):
-        wait_until(client.service_is_ready, timeout, self.spin, what=f"service {client.srv_name}")
-        future = client.call_async(request)
-        wait_until(future.done, timeout, self.spin, what=f"an answer from {client.srv_name}")
-        return future.result()
+        return call_service(client, request, self.spin, timeout)
 
     def reset(self, timeout: float = 10.0) -> tuple[dict, SimState]:
         """Call ~/reset; returns the JSON state it answered and the state it published."""

@@ -103,16 +103,21 @@ def test_ctrl_c_stops_every_node_cleanly_and_still_reports(tmp_path: Path) -> No
     assert "- episodes: " in (out / "report.md").read_text()
 
 
-def test_launch_file_starts_the_four_nodes_with_existing_parameter_files() -> None:
-    """`launch` is not installable here: check the file parses and names real executables and files."""
+def test_the_node_line_up_names_real_executables_and_parameter_files_and_the_launch_file_uses_it() -> None:
+    """`launch` is not installable here: check graph.NODES against setup.py and config/, and the launch file's use of it."""
     import ast
     import re
 
-    source = (REPO_ROOT / "launch" / "winflow.launch.py").read_text()
-    tree = ast.parse(source)
-    assert any(isinstance(n, ast.FunctionDef) and n.name == "generate_launch_description" for n in tree.body)
-    executables = set(re.findall(r'executable="(\w+)"', source))
-    console_scripts = set(re.findall(r'"(\w+) = [\w.]+:main"', (REPO_ROOT / "setup.py").read_text()))
-    assert executables == {"recorder", "sim_node", "fault_injector", "policy_node"} <= console_scripts
-    for name in re.findall(r'"(\w+\.yaml)"', source):
-        assert (REPO_ROOT / "config" / name).is_file(), name
+    from winflow_common import graph
+
+    console_scripts = dict(re.findall(r'"(\w+) = ([\w.]+):main"', (REPO_ROOT / "setup.py").read_text()))
+    assert [spec.key for spec in graph.NODES] == ["recorder", "sim", "fault_injector", "policy"]  # recorder first
+    for spec in graph.NODES:
+        assert console_scripts[spec.executable] == spec.module
+        assert (REPO_ROOT / "config" / spec.params_file).is_file(), spec.params_file
+    tree = ast.parse((REPO_ROOT / "launch" / "winflow.launch.py").read_text())
+    (launch,) = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "generate_launch_description"]
+    (overrides,) = [n.value for n in ast.walk(launch) if isinstance(n, ast.Assign)
+                    and any(isinstance(t, ast.Name) and t.id == "overrides" for t in n.targets)]
+    assert [key.value for key in overrides.keys] == [spec.key for spec in graph.NODES]
+    assert any(isinstance(n, ast.Attribute) and n.attr == "NODES" for n in ast.walk(launch))

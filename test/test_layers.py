@@ -15,7 +15,7 @@ ROS_MODULES = ("rclpy", "rcl_interfaces", "std_msgs", "sensor_msgs", "geometry_m
 ROS_FREE = ("sim_bridge/arm.py", "sim_bridge/faults.py", "sim_bridge/physics.py", "winflow_ros/task.py",
             "winflow_ros/gym_env.py", "winflow_ros/online.py", "winflow_ros/analysis.py",
             "winflow_ros/fault_schedule.py", "winflow_ros/flownets", "winflow_ros/benchmark",
-            "winflow_common/validation.py", "winflow_common/atomic_file.py")
+            "winflow_common/validation.py", "winflow_common/atomic_file.py", "winflow_common/graph.py")
 
 
 def imported_modules(path: Path) -> set[str]:

@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from winflow_common.graph import EpisodeRecord
 from winflow_ros.flownets import WINFlowNetsConfig
 from winflow_ros.main_job import (
     REPO_ROOT, PhaseClock, default_warmup, learning_overrides, parse_args, repository_relative, ros_parameter_text,
@@ -69,8 +70,11 @@ def test_run_json_paths_are_relative_to_the_repository() -> None:
 
 
 def test_progress_rate_is_the_current_phases_own() -> None:
+    def episode(phase: str, env_steps: int) -> EpisodeRecord:
+        return EpisodeRecord(episode=env_steps // 50, env_steps=env_steps, episode_return=-10.0, phase=phase)
+
     clock = PhaseClock()
-    assert clock.rate({"phase": "warmup", "env_steps": 50}, now=0.0) is None
-    assert clock.rate({"phase": "warmup", "env_steps": 1050}, now=1.0) == 1000.0  # warm-up: fast
-    assert clock.rate({"phase": "dual", "env_steps": 1100}, now=2.0) is None      # a new phase: measured afresh
-    assert clock.rate({"phase": "dual", "env_steps": 1200}, now=4.0) == 50.0
+    assert clock.rate(episode("warmup", 50), now=0.0) is None
+    assert clock.rate(episode("warmup", 1050), now=1.0) == 1000.0  # warm-up: fast
+    assert clock.rate(episode("dual", 1100), now=2.0) is None      # a new phase: measured afresh
+    assert clock.rate(episode("dual", 1200), now=4.0) == 50.0

@@ -52,7 +52,7 @@ class Ports:
         self.abandoned += 1
 
     def publish_episode(self, record, training_return):
-        self.records.append(json.loads(json.dumps(record)))  # what goes on the topic is JSON
+        self.records.append(json.loads(record.to_json()))  # what goes on the topic
         self.training_returns.append(training_return)
 
     def publish_phase(self, phase):

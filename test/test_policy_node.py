@@ -13,6 +13,7 @@ import pytest
 import yaml
 
 from ros_helpers import node_process, stop_process, wait_until
+from winflow_common.graph import call_service
 from winflow_ros import policy_params
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
 from winflow_ros.policy_node import CHECKPOINT_FILE, CONFIG_FIELDS, RUNTIME_FIELDS
@@ -96,11 +97,8 @@ class Probe:
         wait_until(predicate, timeout, self.spin, what)
 
     def call(self, client, request, timeout: float = 30.0):
-        assert client.wait_for_service(timeout_sec=timeout), f"{client.srv_name} not available"
-        future = client.call_async(request)
-        self.rclpy.spin_until_future_complete(self.node, future, timeout_sec=timeout)
-        assert future.result() is not None, f"{client.srv_name} did not answer"
-        return future.result()
+        return call_service(client, request, lambda seconds: self.rclpy.spin_once(self.node, timeout_sec=seconds),
+                            timeout)
 
     def trigger(self, client):
         from std_srvs.srv import Trigger

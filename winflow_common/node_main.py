@@ -1,13 +1,8 @@
 """The one `main()` body of the nodes: init, spin, refuse a bad start-up with exit code 2, stop cleanly.
 
-Stopping: SIGINT (Ctrl-C, `ros2 launch`) and SIGTERM (`ros2 launch` after its grace period, or the
-death of a launching process) only set a flag (winflow_common.processes.catch_stop_signals); the spin
-loop sees it between two callbacks and the node shuts down in order, exit code 0. rclpy's own
-handlers are not used: they raise KeyboardInterrupt wherever the main thread happens to be and
-shut the context down from another thread. Inside a subscription's take_message the
-KeyboardInterrupt surfaces as "RuntimeError: Unable to convert call argument '0' to Python
-object" (exit code 1 for the policy node in 1 of 12 and 4 of 29 short main jobs on loaded cores,
-bench/bench_stops.py), and a context shut down under a running spin fails it with an RCLError.
+SIGINT and SIGTERM only set a flag (winflow_common.processes.catch_stop_signals) that the spin loop
+checks between callbacks, so a node always stops between two callbacks with exit code 0; rclpy's
+own handlers are not used (docs/nodes.md, "Stopping", says what they broke).
 """
 from __future__ import annotations
 

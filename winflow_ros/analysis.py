@@ -41,11 +41,12 @@ from pathlib import Path
 
 import numpy as np
 
-from winflow_ros import task
 from winflow_common.atomic_file import atomic_write_bytes
+from winflow_common.graph import EPISODES, FAULT_EVENTS, EpisodeRecord, FaultEventRecord, RecordError
+from winflow_ros import task
 
-EPISODE_TOPIC = "learning/episode"
-FAULT_TOPIC = "fault_events"
+EPISODE_TOPIC = EPISODES.name
+FAULT_TOPIC = FAULT_EVENTS.name
 STRING_TYPE = "std_msgs/msg/String"
 PHASE_COLOURS = {"pretrain": "#d9d9d9", "warmup": "#fde0c5", "dual": "#d4e8d4"}
 CURVE_PNG = "learning_curve.png"
@@ -237,45 +238,26 @@ def monotone_steps(episodes: list[Episode]) -> tuple[list[Episode], list[Restart
     return placed, restarts
 
 
-def _json_object(text: str) -> dict | None:
-    try:
-        value = json.loads(text)
-    except (json.JSONDecodeError, TypeError):
-        return None
-    return value if isinstance(value, dict) else None
-
-
-def _finite(value: object) -> float | None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        return None
-    return float(value)
-
-
 def _episode(text: str, receive_time: float) -> Episode | None:
     """An Episode from its JSON, or None if a required field is missing or not a finite number."""
-    record = _json_object(text)
-    if record is None:
+    try:
+        record = EpisodeRecord.from_json(text)
+    except RecordError:
         return None
-    steps, ret = _finite(record.get("env_steps")), _finite(record.get("return"))
-    if steps is None or ret is None:
-        return None
-    losses = record.get("losses") if isinstance(record.get("losses"), dict) else {}
-    wall = _finite(record.get("wall_time"))
-    return Episode(index=int(record.get("episode", -1)), env_steps=int(steps), ret=ret,
-                   phase=str(record.get("phase", "unknown")), time=wall if wall is not None else receive_time,
-                   losses={k: v for k, v in losses.items() if _finite(v) is not None},
-                   buffer_size=record.get("buffer_size"), evaluation=record.get("evaluation") is True,
-                   training=record.get("training") is not False)
+    return Episode(index=record.episode, env_steps=record.env_steps, ret=record.episode_return, phase=record.phase,
+                   time=record.wall_time if math.isfinite(record.wall_time) else receive_time,
+                   losses={k: v for k, v in record.losses.items() if v is not None},
+                   buffer_size=record.buffer_size, evaluation=record.evaluation, training=record.training)
 
 
 def _fault_event(text: str, receive_time: float) -> FaultEvent | None:
-    record = _json_object(text)
-    if record is None or not isinstance(record.get("fault"), str):
+    try:
+        record = FaultEventRecord.from_json(text)
+    except RecordError:
         return None
-    wall = _finite(record.get("wall_time"))
-    settings = record.get("settings") if isinstance(record.get("settings"), dict) else {}
-    return FaultEvent(fault=record["fault"], settings=settings, time=wall if wall is not None else receive_time,
-                      sim_time=_finite(record.get("sim_time")))
+    return FaultEvent(fault=record.fault, settings=record.settings,
+                      time=record.wall_time if math.isfinite(record.wall_time) else receive_time,
+                      sim_time=record.sim_time)
 
 
 def fault_switches(events: list[FaultEvent]) -> list[FaultEvent]:

@@ -8,7 +8,6 @@ so a late recorder still gets the current fault). See docs/nodes.md.
 """
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Sequence
 
@@ -16,19 +15,19 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParam
 from rcl_interfaces.srv import SetParametersAtomically
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
 from sim_bridge.arm import CONTROL_PERIOD, N_ACTUATORS
 from sim_bridge.faults import EFFECTS, FAULT_NAMES, FAULT_PARAMETERS, FaultError, FaultSpec
+from winflow_common import graph
+from winflow_common.graph import FaultEventRecord, qos
 from winflow_common.node_main import spin_node
 from winflow_ros.fault_schedule import ENTRY_FORMAT, FaultSchedule, ScheduledSwitch, parse_schedule
 
-NODE_NAME = "fault_injector"
-FAULT_EVENTS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
+NODE_NAME = graph.NODE["fault_injector"].name
 SYNC_PERIOD = 0.5  # s (wall): how often a fault the sim has not confirmed yet is retried
 APPLY_TIMEOUT = 5.0  # s (wall): a request the sim has not answered by then is abandoned and retried
 WAITING_WARNING_PERIOD = 30.0  # s (wall): a sim absent this long is worth a warning (it may still be starting)
@@ -61,9 +60,9 @@ class FaultInjectorNode(Node):
         self._sim_time: float | None = None
         self._schedule = FaultSchedule(_schedule_switches(self.get_parameter("schedule").value))
 
-        self._events_pub = self.create_publisher(String, "fault_events", FAULT_EVENTS_QOS)
+        self._events_pub = self.create_publisher(String, graph.FAULT_EVENTS.name, qos(graph.FAULT_EVENTS))
         self._client = self.create_client(SetParametersAtomically, f"{sim_node}/set_parameters_atomically")
-        self.create_subscription(Clock, "/clock", self._on_clock,
+        self.create_subscription(Clock, graph.CLOCK.name, self._on_clock,
                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.create_timer(SYNC_PERIOD, self._sync)
         self.add_on_set_parameters_callback(self._validate_parameters)
@@ -200,18 +199,12 @@ class FaultInjectorNode(Node):
 
     def _publish_event(self, spec: FaultSpec, source: str) -> None:
         sim_time = self._sim_time
-        event = {
-            "fault": spec.name,
-            "settings": spec.settings(),
-            "sim_time": sim_time,
-            # The sim's clock in control periods (resets advance it too): what `step=n` schedule entries
-            # count. Not the policy's env steps, which reports use as the fault step.
-            "sim_step": round(sim_time / CONTROL_PERIOD),
-            "wall_time": time.time(),
-            "source": source,
-            "sim_parameters": spec.knob_values(),
-        }
-        self._events_pub.publish(String(data=json.dumps(event)))
+        # sim_step: the sim's clock in control periods (resets advance it too), what `step=n` schedule
+        # entries count; not the policy's env steps, which reports use as the fault step.
+        event = FaultEventRecord(fault=spec.name, settings=spec.settings(), sim_time=sim_time,
+                                 sim_step=round(sim_time / CONTROL_PERIOD), source=source,
+                                 sim_parameters=spec.knob_values())
+        self._events_pub.publish(String(data=event.to_json()))
         self.get_logger().info(f"fault {spec.name!r} applied at sim time {sim_time:.3f} s")
 
 

@@ -30,15 +30,16 @@ from typing import IO
 import rclpy
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
 from sim_bridge.faults import FAULT_NAMES
+from winflow_common import graph
+from winflow_common.graph import EpisodeRecord, FaultEventRecord, ServiceError, call_service, qos
+from winflow_common.processes import StopRequest, catch_stop_signals, start_process_group, stop_process_group
 from winflow_ros.analysis import BagError, analyze
 from winflow_ros.flownets.config import VARIANTS, WINFlowNetsConfig
-from winflow_common.processes import StopRequest, catch_stop_signals, start_process_group, stop_process_group
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "winflow_ros"
@@ -147,18 +148,20 @@ class Monitor:
     def __init__(self, stop_request: StopRequest) -> None:
         self._stop_request = stop_request
         self.node = rclpy.create_node("winflow_main_job")
-        self.episodes: list[dict] = []
-        self.fault_events: list[dict] = []
-        self.node.create_subscription(String, "learning/episode", self._on_episode, 100)
-        self.node.create_subscription(String, "fault_events", lambda m: self.fault_events.append(json.loads(m.data)),
-                                      QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        self._set_parameters = self.node.create_client(SetParameters, "/fault_injector/set_parameters")
-        self._pause = self.node.create_client(SetBool, "/reacher_sim/pause")
-        self._matched = self.node.create_client(Trigger, "/recorder/matched_publishers")
-        self._save = self.node.create_client(Trigger, "/winflow_policy/save_checkpoint")
+        self.episodes: list[EpisodeRecord] = []
+        self.fault_events: list[FaultEventRecord] = []
+        self.node.create_subscription(String, graph.EPISODES.name, self._on_episode, 100)
+        self.node.create_subscription(String, graph.FAULT_EVENTS.name, self._on_fault_event, qos(graph.FAULT_EVENTS))
+        self._set_parameters = self.node.create_client(SetParameters, f"/{graph.NODE['fault_injector'].name}/set_parameters")
+        self._pause = self.node.create_client(SetBool, f"/{graph.NODE['sim'].name}/pause")
+        self._matched = self.node.create_client(Trigger, f"/{graph.NODE['recorder'].name}/matched_publishers")
+        self._save = self.node.create_client(Trigger, f"/{graph.NODE['policy'].name}/save_checkpoint")
 
     def _on_episode(self, msg) -> None:
-        self.episodes.append(json.loads(msg.data))
+        self.episodes.append(EpisodeRecord.from_json(msg.data))
+
+    def _on_fault_event(self, msg) -> None:
+        self.fault_events.append(FaultEventRecord.from_json(msg.data))
 
     def spin(self, seconds: float) -> None:
         """Handle what arrives within `seconds`; Interrupted once a stop signal came."""
@@ -166,23 +169,26 @@ class Monitor:
         if self._stop_request:
             raise Interrupted(self._stop_request.name)
 
+    @property
+    def matched_service(self) -> str:
+        return self._matched.srv_name
+
+    @property
+    def pause_service(self) -> str:
+        return self._pause.srv_name
+
+    @property
+    def fault_service(self) -> str:
+        return self._set_parameters.srv_name
+
     def service_ready(self, service: str) -> bool:
         return any(name == service for name, _ in self.node.get_service_names_and_types())
 
     def _call(self, client, request, timeout: float = 10.0):
-        deadline = time.monotonic() + timeout
-        while not client.service_is_ready():
-            if time.monotonic() > deadline:
-                raise RunError(f"{client.srv_name} is not available")
-            self.spin(0.1)
-        future = client.call_async(request)
-        deadline = time.monotonic() + timeout
-        while not future.done() and time.monotonic() < deadline:
-            self.spin(0.1)
-        if future.result() is None:
-            client.remove_pending_request(future)
-            raise RunError(f"{client.srv_name} did not answer")
-        return future.result()
+        try:
+            return call_service(client, request, self.spin, timeout)
+        except ServiceError as error:
+            raise RunError(str(error)) from None
 
     def set_fault(self, fault: str) -> None:
         """What `ros2 param set /fault_injector fault <fault>` does; RunError if refused."""
@@ -289,24 +295,24 @@ class PhaseClock:
 
     def rate(self, episode: dict, now: float) -> float | None:
         """The current phase's rate after this episode; None until the phase has two episodes."""
-        if episode["phase"] != self.phase:
-            self.phase, self._start = episode["phase"], (now, episode["env_steps"])
+        if episode.phase != self.phase:
+            self.phase, self._start = episode.phase, (now, episode.env_steps)
             return None
         started, steps = self._start
-        return (episode["env_steps"] - steps) / (now - started) if now > started else None
+        return (episode.env_steps - steps) / (now - started) if now > started else None
 
 
 def _progress(episode: dict, steps: int, rate: float | None) -> str:
-    losses = " ".join(f"{k} {v:.3g}" for k, v in episode["losses"].items() if v is not None and k.endswith("loss"))
+    losses = " ".join(f"{k} {v:.3g}" for k, v in episode.losses.items() if v is not None and k.endswith("loss"))
     if not rate:
         pace = "rate: measuring"
     else:
-        eta = (steps - episode["env_steps"]) / rate
+        eta = (steps - episode.env_steps) / rate
         # Warm-up trains G only: the dual phase after it is slower, so its ETA is a lower bound.
-        pace = f"{rate:.0f} steps/s ({episode['phase']}) | eta {'>= ' if episode['phase'] != 'dual' else ''}{eta:.0f} s"
-    return (f"[main_job] {episode['env_steps']}/{steps} env steps | episode {episode['episode']} | "
-            f"phase {episode['phase']}{' (evaluation)' if episode.get('evaluation') else ''} | "
-            f"return {episode['return']:.2f} | {losses} | {pace}")
+        pace = f"{rate:.0f} steps/s ({episode.phase}) | eta {'>= ' if episode.phase != 'dual' else ''}{eta:.0f} s"
+    return (f"[main_job] {episode.env_steps}/{steps} env steps | episode {episode.episode} | "
+            f"phase {episode.phase}{' (evaluation)' if episode.evaluation else ''} | "
+            f"return {episode.episode_return:.2f} | {losses} | {pace}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -320,20 +326,16 @@ def run(args: argparse.Namespace) -> int:
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     configs = config_dir()
     fault_step = round(args.steps * args.fault_at) if args.fault != "none" else None
-    children = {
-        "recorder": Child("recorder", node_command("winflow_ros.recorder_node", configs / "recorder.yaml",
-                                                   {"output": bag, "storage": args.storage}), logs / "recorder.log"),
-        "sim": Child("sim", node_command("sim_bridge.sim_node", configs / "sim.yaml",
-                                         {"mode": "lockstep", "seed": args.seed}), logs / "sim.log"),
-        "fault_injector": Child("fault_injector", node_command("winflow_ros.fault_injector_node",
-                                                               configs / "fault_injector.yaml", {}),
-                                logs / "fault_injector.log"),
-        "policy": Child("policy", node_command("winflow_ros.policy_node", configs / "policy.yaml", {
-            **args.learning_overrides,
-            "mode": "lockstep", "variant": args.variant, "seed": args.seed, "warmup_steps": args.warmup_steps,
-            "checkpoint_dir": out / "checkpoints", "checkpoint_every_episodes": CHECKPOINT_EVERY}),
-                        logs / "policy.log"),
+    overrides: dict[str, dict[str, object]] = {
+        "recorder": {"output": bag, "storage": args.storage},
+        "sim": {"mode": "lockstep", "seed": args.seed},
+        "fault_injector": {},
+        "policy": {**args.learning_overrides,
+                   "mode": "lockstep", "variant": args.variant, "seed": args.seed, "warmup_steps": args.warmup_steps,
+                   "checkpoint_dir": out / "checkpoints", "checkpoint_every_episodes": CHECKPOINT_EVERY},
     }
+    children = {spec.key: Child(spec.key, node_command(spec.module, configs / spec.params_file, overrides[spec.key]),
+                                logs / f"{spec.key}.log") for spec in graph.NODES}
     (out / "run.json").write_text(json.dumps({
         # Paths under the repository are relative to it; the job's own arguments to the folder it ran in.
         "cwd": repository_relative([os.getcwd()]),
@@ -357,18 +359,18 @@ def run(args: argparse.Namespace) -> int:
             recorder.start(env)
             started.append(recorder)
             # Its service comes up after its subscriptions: then it is ready to record.
-            wait_for("the recorder", lambda: monitor.service_ready("/recorder/matched_publishers"), monitor, started)
+            wait_for("the recorder", lambda: monitor.service_ready(monitor.matched_service), monitor, started)
             print(f"[main_job] recorder is up, writing {bag}")
             for name in ("sim", "fault_injector"):
                 children[name].start(env)
                 started.append(children[name])
-            wait_for("the sim and the fault injector", lambda: monitor.service_ready("/reacher_sim/pause")
-                     and monitor.service_ready("/fault_injector/set_parameters"), monitor, started)
+            wait_for("the sim and the fault injector", lambda: monitor.service_ready(monitor.pause_service)
+                     and monitor.service_ready(monitor.fault_service), monitor, started)
             # The paused sim holds the run until the recorder has matched every publisher of it.
             monitor.pause_sim(True)
             children["policy"].start(env)
             started.append(children["policy"])
-            wait_for("the policy", lambda: monitor.node.count_publishers("/learning/episode") > 0, monitor, started)
+            wait_for("the policy", lambda: monitor.node.count_publishers(f"/{graph.EPISODES.name}") > 0, monitor, started)
             wait_for("the recorder to hear every node", monitor.recorder_hears_everyone, monitor, started)
             monitor.pause_sim(False)
             print("[main_job] sim, fault injector and policy started, the recorder hears them all; training")
@@ -422,22 +424,22 @@ def train(args: argparse.Namespace, monitor: Monitor, children: list[Child], fau
         for child in children:
             if not child.alive():
                 raise RunError(f"{child.name} exited with code {child.process.returncode}:\n{child.log_tail()}")
-        if switched and not confirmed and any(e["fault"] == args.fault for e in monitor.fault_events):
+        if switched and not confirmed and any(e.fault == args.fault for e in monitor.fault_events):
             confirmed = True
-            event = next(e for e in monitor.fault_events if e["fault"] == args.fault)
-            print(f"[main_job] fault_events: {args.fault!r} applied at sim time {event['sim_time']}")
+            event = next(e for e in monitor.fault_events if e.fault == args.fault)
+            print(f"[main_job] fault_events: {args.fault!r} applied at sim time {event.sim_time}")
         if len(monitor.episodes) > seen:
             seen, last_episode_time = len(monitor.episodes), now
             latest = monitor.episodes[-1]
-            done = latest["env_steps"] >= args.steps
+            done = latest.env_steps >= args.steps
             rate = clock.rate(latest, now)
             if seen % 10 == 0 or now - last_progress > PROGRESS_PERIOD or done:
                 print(_progress(latest, args.steps, rate), flush=True)
                 last_progress = now
-            if fault_step is not None and not switched and latest["env_steps"] >= fault_step:
+            if fault_step is not None and not switched and latest.env_steps >= fault_step:
                 monitor.set_fault(args.fault)
                 switched = True
-                print(f"[main_job] fault {args.fault!r} switched on at {latest['env_steps']} env steps")
+                print(f"[main_job] fault {args.fault!r} switched on at {latest.env_steps} env steps")
             if done:
                 if switched and not confirmed:
                     raise RunError(f"the switch to {args.fault!r} never appeared on fault_events")

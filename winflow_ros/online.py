@@ -23,10 +23,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from winflow_common.graph import FINGERTIP, JOINT_STATES, TARGET, EpisodeRecord
 from winflow_ros import task
 from winflow_ros.flownets import RUNTIME_FIELDS, CheckpointError, FlowActor, WINFlowNetsAgent, WINFlowNetsConfig
 
-STATE_PARTS = ("joint_states", "target", "fingertip")
+STATE_PARTS = (JOINT_STATES.name, TARGET.name, FINGERTIP.name)  # the messages of one state, by topic
 CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(WINFlowNetsConfig))
 LATENCY_WINDOW = 2000  # control latencies kept for the diagnostics percentiles
 MAX_PENDING_STAMPS = 16  # incomplete states kept while their other parts are on the way
@@ -49,7 +50,7 @@ class ControlPorts(Protocol):
     def abandon_reset(self) -> None:
         """Forget the reset request in flight (its answer, if any, is ignored)."""
 
-    def publish_episode(self, record: dict[str, Any], training_return: float | None) -> None: ...
+    def publish_episode(self, record: EpisodeRecord, training_return: float | None) -> None: ...
 
     def publish_phase(self, phase: str) -> None: ...
 
@@ -419,14 +420,12 @@ class OnlineLoop:
                 for t in episode.transitions:
                     agent.observe(t.obs, t.action, t.reward, t.next_obs, t.episode_end, t.distance)
                 losses = agent.end_episode()
-            record = {
-                "episode": agent.episodes, "env_steps": agent.env_steps, "return": episode.episode_return,
-                "phase": episode.phase, "evaluation": episode.evaluation, "losses": losses,
-                "buffer_size": agent.buffer_size, "sim_time": episode.state.stamp * 1e-9,
-                "training": episode.training, "wall_time": time.time(),
-            }
-            if agent.phase == "pretrain" or episode.phase == "pretrain":
-                record["pretrain_env_steps"] = agent.pretrain_env_steps
+            record = EpisodeRecord(
+                episode=agent.episodes, env_steps=agent.env_steps, episode_return=episode.episode_return,
+                phase=episode.phase, evaluation=episode.evaluation, training=episode.training, losses=losses,
+                buffer_size=agent.buffer_size, sim_time=episode.state.stamp * 1e-9,
+                pretrain_env_steps=(agent.pretrain_env_steps
+                                    if agent.phase == "pretrain" or episode.phase == "pretrain" else None))
             if self.settings.realtime and not episode.evaluation and episode.training:
                 with self._actor_lock:
                     self._staged_actor.sync_from(agent)
@@ -448,31 +447,31 @@ class OnlineLoop:
         self._ports.publish_episode(record, episode.episode_return if trained else None)
         self._log_progress(record)
 
-    def _log_progress(self, record: dict[str, Any]) -> None:
-        if record["evaluation"]:  # rare and the figure users look for: always logged
-            self._ports.log("info", f"evaluation episode after {record['env_steps']} env steps | "
-                            f"return {record['return']:.2f} (argmax of F, not stored)")
+    def _log_progress(self, record: EpisodeRecord) -> None:
+        if record.evaluation:  # rare and the figure users look for: always logged
+            self._ports.log("info", f"evaluation episode after {record.env_steps} env steps | "
+                            f"return {record.episode_return:.2f} (argmax of F, not stored)")
             return
         # Evaluations are not counted here, so a progress line falls on no evaluation's turn.
         self._reported_episodes += 1
         if self._reported_episodes % self.settings.log_every_episodes:
             return
-        if not record["training"]:
-            self._ports.log("info", f"act-only episode | return {record['return']:.2f} (argmax of F) | training is "
-                            f"off: nothing stored or trained, agent at {record['episode']} episodes, "
-                            f"{record['env_steps']} env steps")
+        if not record.training:
+            self._ports.log("info", f"act-only episode | return {record.episode_return:.2f} (argmax of F) | training "
+                            f"is off: nothing stored or trained, agent at {record.episode} episodes, "
+                            f"{record.env_steps} env steps")
             return
         count = len(self._recent_returns)
-        losses = " ".join(f"{k} {'n/a' if v is None else f'{v:.4g}'}" for k, v in record["losses"].items())
+        losses = " ".join(f"{k} {'n/a' if v is None else f'{v:.4g}'}" for k, v in record.losses.items())
         rate = ""
         if len(self._step_times) > 1:
             span = self._step_times[-1] - self._step_times[0]
             rate = f" | {(len(self._step_times) - 1) / span:.0f} steps/s" if span > 0 else ""
         self._ports.log(
             "info",
-            f"episode {record['episode']} | env steps {record['env_steps']} | phase {record['phase']} | "
-            f"return {record['return']:.2f} (mean of last {count}: {float(np.mean(self._recent_returns)):.2f}) | "
-            f"{losses} | buffer {record['buffer_size']}{rate}")
+            f"episode {record.episode} | env steps {record.env_steps} | phase {record.phase} | "
+            f"return {record.episode_return:.2f} (mean of last {count}: {float(np.mean(self._recent_returns)):.2f}) | "
+            f"{losses} | buffer {record.buffer_size}{rate}")
 
     def _publish_phase(self, phase: str) -> None:
         if phase != self._published_phase:

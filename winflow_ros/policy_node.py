@@ -8,7 +8,6 @@ the loop. One SingleThreadedExecutor runs every callback and none waits on a fut
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -20,21 +19,22 @@ from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 from std_srvs.srv import Trigger
 
+from winflow_common import graph
+from winflow_common.graph import EpisodeRecord, qos
 from winflow_common.node_main import InvalidParameterError, spin_node
 from winflow_ros import task
 from winflow_ros.flownets import RUNTIME_FIELDS, CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig
-from winflow_ros.online import CONFIG_FIELDS, STATE_PARTS, OnlineLoop, OnlineSettings, agent_summary, fitting_agent
+from winflow_ros.online import CONFIG_FIELDS, OnlineLoop, OnlineSettings, agent_summary, fitting_agent
 
-NODE_NAME = "winflow_policy"
+NODE_NAME = graph.NODE["policy"].name
 MODES = ("lockstep", "realtime")
 CHECKPOINT_FILE = "winflow_policy.ckpt"
-PHASE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+STATE_TOPICS = (graph.JOINT_STATES, graph.TARGET, graph.FINGERTIP)
 WATCHDOG_PERIOD = 0.25  # s (wall)
 DIAGNOSTICS_PERIOD = 1.0  # s (wall)
 WARNING_PERIOD = 5.0  # s (wall) between two repeats of one warning
@@ -71,17 +71,18 @@ class PolicyNode(Node):
             checkpoint_path=self._checkpoint_path(),
             **{name: self._param(name) for name in RUNTIME_NODE_FIELDS})
 
-        self._command_pub = self.create_publisher(Float64MultiArray, "joint_commands", 10)
-        self._episode_pub = self.create_publisher(String, "learning/episode", 10)
-        self._return_pub = self.create_publisher(Float64, "learning/episode_return", 10)
-        self._phase_pub = self.create_publisher(String, "learning/phase", PHASE_QOS)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "diagnostics", 10)
+        self._command_pub = self.create_publisher(Float64MultiArray, graph.JOINT_COMMANDS.name, qos(graph.JOINT_COMMANDS))
+        self._episode_pub = self.create_publisher(String, graph.EPISODES.name, qos(graph.EPISODES))
+        self._return_pub = self.create_publisher(Float64, graph.EPISODE_RETURNS.name, qos(graph.EPISODE_RETURNS))
+        self._phase_pub = self.create_publisher(String, graph.PHASE.name, qos(graph.PHASE))
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, graph.DIAGNOSTICS.name, qos(graph.DIAGNOSTICS))
         self._reset_client = self.create_client(Trigger, f"{self._param('sim_node')}/reset")
         self._reset_future: Future | None = None
         self._loop = OnlineLoop(self._initial_agent(settings.checkpoint_path), settings, self)
 
-        for part, msg_type in zip(STATE_PARTS, (JointState, PointStamped, PointStamped)):
-            self.create_subscription(msg_type, part, lambda msg, p=part: self._loop.on_message(p, msg), 10)
+        for topic, msg_type in zip(STATE_TOPICS, (JointState, PointStamped, PointStamped)):
+            self.create_subscription(msg_type, topic.name, lambda msg, p=topic.name: self._loop.on_message(p, msg),
+                                     qos(topic))
         self.create_timer(WATCHDOG_PERIOD, self._loop.watchdog)
         self.create_service(Trigger, "~/save_checkpoint", self._on_save)
         self.create_service(Trigger, "~/load_checkpoint", self._on_load)
@@ -219,10 +220,10 @@ class PolicyNode(Node):
             self._reset_client.remove_pending_request(self._reset_future)
             self._reset_future = None
 
-    def publish_episode(self, record: dict[str, Any], training_return: float | None) -> None:
+    def publish_episode(self, record: EpisodeRecord, training_return: float | None) -> None:
         if training_return is not None:
             self._return_pub.publish(Float64(data=training_return))  # training returns only
-        self._episode_pub.publish(String(data=json.dumps(record)))
+        self._episode_pub.publish(String(data=record.to_json()))
 
     def publish_phase(self, phase: str) -> None:
         self._phase_pub.publish(String(data=phase))

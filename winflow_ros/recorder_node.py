@@ -14,7 +14,6 @@ from __future__ import annotations
 import importlib
 import json
 import time
-from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
@@ -27,9 +26,10 @@ from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
 from std_srvs.srv import Trigger
 
+from winflow_common import graph
 from winflow_common.node_main import InvalidParameterError, spin_node
 
-NODE_NAME = "recorder"
+NODE_NAME = graph.NODE["recorder"].name
 STORAGE_PLUGINS = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 BAG_VERSION = 9  # rosbag2 metadata version written by ROS 2 Jazzy
 QUEUE_DEPTH = 1000  # messages a subscription holds while the recorder catches up (a few s of a run)
@@ -37,32 +37,11 @@ DRAIN_TIMEOUT = 10.0  # s: at most this long writing queued messages after a sto
 DRAIN_QUIET = 0.3  # s without a message published before the stop, after which the queues count as drained
 
 
-@dataclass(frozen=True)
-class KnownTopic:
-    """Type and publisher QoS of a topic of this project (docs/architecture.md, Messages)."""
-
-    msgtype: str
-    transient_local: bool = False
-    best_effort: bool = False
-    depth: int = QUEUE_DEPTH
-
-
-KNOWN_TOPICS: dict[str, KnownTopic] = {
-    "joint_states": KnownTopic("sensor_msgs/msg/JointState"),
-    "target": KnownTopic("geometry_msgs/msg/PointStamped"),
-    "fingertip": KnownTopic("geometry_msgs/msg/PointStamped"),
-    # Best effort matches both reliable and best-effort /clock publishers.
-    "clock": KnownTopic("rosgraph_msgs/msg/Clock", best_effort=True),
-    "joint_commands": KnownTopic("std_msgs/msg/Float64MultiArray"),
-    "fault_events": KnownTopic("std_msgs/msg/String", transient_local=True),
-    "learning/episode": KnownTopic("std_msgs/msg/String"),
-    "learning/episode_return": KnownTopic("std_msgs/msg/Float64"),
-    "learning/phase": KnownTopic("std_msgs/msg/String", transient_local=True),
-    "diagnostics": KnownTopic("diagnostic_msgs/msg/DiagnosticArray"),
-}
-
-DEFAULT_TOPICS = ["joint_states", "target", "fingertip", "/clock", "joint_commands", "fault_events",
-                  "learning/episode", "learning/episode_return", "learning/phase", "diagnostics"]
+# The project's topics by name; their recorder subscriptions are made at start-up.
+KNOWN_TOPICS: dict[str, graph.Topic] = {topic.name.lstrip("/"): topic for topic in graph.TOPICS}
+# Best effort matches both reliable and best-effort publishers (some tools publish /clock best effort).
+BEST_EFFORT_TOPICS = frozenset({graph.CLOCK.name.lstrip("/")})
+DEFAULT_TOPICS = [topic.name for topic in graph.TOPICS]
 
 
 def message_class(msgtype: str) -> type:
@@ -115,11 +94,12 @@ class Recorder(Node):
             if known is None:
                 self._pending.append(resolved)
                 continue
+            best_effort = topic.lstrip("/") in BEST_EFFORT_TOPICS
             qos = QoSProfile(
-                depth=known.depth, history=HistoryPolicy.KEEP_LAST,
-                reliability=ReliabilityPolicy.BEST_EFFORT if known.best_effort else ReliabilityPolicy.RELIABLE,
-                durability=DurabilityPolicy.TRANSIENT_LOCAL if known.transient_local else DurabilityPolicy.VOLATILE)
-            self._subscribe(resolved, known.msgtype, qos)
+                depth=QUEUE_DEPTH, history=HistoryPolicy.KEEP_LAST,
+                reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL if known.latched else DurabilityPolicy.VOLATILE)
+            self._subscribe(resolved, known.type_name, qos)
         self._discovery_timer = self.create_timer(0.5, self._discover) if self._pending else None
         self.create_service(Trigger, "~/matched_publishers", self._on_matched_publishers)
         self.get_logger().info(

@@ -1,0 +1,202 @@
+"""The ROS graph's shape in one place: the node line-up, topic names and QoS, and the JSON records.
+
+Every node, the main job, the launch file, the recorder, the analysis and the tests take names from
+here. The two JSON records (`learning/episode`, `fault_events`) are dataclasses with one JSON round
+trip, so what the policy and the fault injector write is what the analysis and the main job read.
+Importing this module needs no ROS; qos() and call_service() import rclpy when called.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+# ---- nodes -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node of the system: how ros2 run / launch and the main job start it."""
+
+    key: str  # the main job's name for it (logs/<key>.log)
+    name: str  # ROS node name
+    executable: str  # console script (ros2 run winflow_ros <executable>)
+    module: str  # python -m <module>
+    params_file: str  # in config/ (share/winflow_ros/config when installed)
+
+
+# Start order: the recorder first, so it hears every other node's first messages.
+NODES: tuple[NodeSpec, ...] = (
+    NodeSpec("recorder", "recorder", "recorder", "winflow_ros.recorder_node", "recorder.yaml"),
+    NodeSpec("sim", "reacher_sim", "sim_node", "sim_bridge.sim_node", "sim.yaml"),
+    NodeSpec("fault_injector", "fault_injector", "fault_injector", "winflow_ros.fault_injector_node",
+             "fault_injector.yaml"),
+    NodeSpec("policy", "winflow_policy", "policy_node", "winflow_ros.policy_node", "policy.yaml"),
+)
+NODE = {spec.key: spec for spec in NODES}
+
+# ---- topics ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str  # relative names follow the node's namespace
+    type_name: str  # as in bags: package/msg/Type
+    latched: bool = False  # transient local: a late subscriber gets the last messages
+    depth: int = 10
+
+
+JOINT_STATES = Topic("joint_states", "sensor_msgs/msg/JointState")
+TARGET = Topic("target", "geometry_msgs/msg/PointStamped")
+FINGERTIP = Topic("fingertip", "geometry_msgs/msg/PointStamped")
+CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock")
+JOINT_COMMANDS = Topic("joint_commands", "std_msgs/msg/Float64MultiArray")
+FAULT_EVENTS = Topic("fault_events", "std_msgs/msg/String", latched=True)
+EPISODES = Topic("learning/episode", "std_msgs/msg/String")
+EPISODE_RETURNS = Topic("learning/episode_return", "std_msgs/msg/Float64")
+PHASE = Topic("learning/phase", "std_msgs/msg/String", latched=True, depth=1)
+DIAGNOSTICS = Topic("diagnostics", "diagnostic_msgs/msg/DiagnosticArray")
+TOPICS: tuple[Topic, ...] = (JOINT_STATES, TARGET, FINGERTIP, CLOCK, JOINT_COMMANDS, FAULT_EVENTS, EPISODES,
+                             EPISODE_RETURNS, PHASE, DIAGNOSTICS)
+
+
+def qos(topic: Topic) -> Any:
+    """The rclpy QoSProfile of a topic (reliable; transient local when latched)."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(depth=topic.depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if topic.latched else DurabilityPolicy.VOLATILE)
+
+
+# ---- records ---------------------------------------------------------------------------------
+
+
+class RecordError(ValueError):
+    """A JSON record that is not one (the message says what is wrong)."""
+
+
+def _object(text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except (json.JSONDecodeError, TypeError) as error:
+        raise RecordError(f"not JSON: {error}") from None
+    if not isinstance(value, dict):
+        raise RecordError(f"not a JSON object: {text[:80]!r}")
+    return value
+
+
+def _finite(value: object) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return None
+    return float(value)
+
+
+def _int(value: object, default: int | None = None) -> int | None:
+    return value if isinstance(value, int) and not isinstance(value, bool) else default
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One finished episode of the policy, on learning/episode (docs/architecture.md, "Messages")."""
+
+    episode: int  # training episodes the agent has completed
+    env_steps: int  # the agent's env steps after the episode
+    episode_return: float  # dense Reacher-v5 return ("return" in JSON)
+    phase: str  # the phase the episode was collected in
+    evaluation: bool = False  # greedy, neither stored nor trained on
+    training: bool = True  # false: act-only (training was off when it began)
+    losses: dict[str, float | None] = field(default_factory=dict)
+    buffer_size: int | None = None
+    sim_time: float | None = None
+    wall_time: float = field(default_factory=time.time)
+    pretrain_env_steps: int | None = None  # cflownets: only while or right after pretraining
+
+    def to_json(self) -> str:
+        values = asdict(self)
+        values["return"] = values.pop("episode_return")
+        if values["pretrain_env_steps"] is None:
+            del values["pretrain_env_steps"]
+        return json.dumps(values)
+
+    @classmethod
+    def from_json(cls, text: str) -> EpisodeRecord:
+        """RecordError if env_steps or return is missing or not finite; other fields are optional (older bags)."""
+        values = _object(text)
+        steps, episode_return = _finite(values.get("env_steps")), _finite(values.get("return"))
+        if steps is None or episode_return is None:
+            raise RecordError("an episode record needs finite env_steps and return")
+        losses = values.get("losses") if isinstance(values.get("losses"), dict) else {}
+        wall_time = _finite(values.get("wall_time"))
+        return cls(
+            episode=_int(values.get("episode"), -1), env_steps=int(steps), episode_return=episode_return,
+            phase=str(values.get("phase", "unknown")), evaluation=values.get("evaluation") is True,
+            training=values.get("training") is not False,
+            losses={key: _finite(value) for key, value in losses.items()},
+            buffer_size=_int(values.get("buffer_size")),
+            sim_time=_finite(values.get("sim_time")),
+            wall_time=wall_time if wall_time is not None else math.nan,
+            pretrain_env_steps=_int(values.get("pretrain_env_steps")),
+        )
+
+
+@dataclass(frozen=True)
+class FaultEventRecord:
+    """One fault switch the sim confirmed, on fault_events."""
+
+    fault: str
+    settings: dict[str, Any]  # the active fault's settings, under the injector's parameter names
+    sim_time: float | None
+    sim_step: int | None = None  # the sim clock in control periods (what step=n schedule entries count)
+    wall_time: float = field(default_factory=time.time)
+    source: str = "parameter"  # a parameter set or "schedule <entry>"
+    sim_parameters: dict[str, list[float]] = field(default_factory=dict)  # the knob values sent to the sim
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> FaultEventRecord:
+        """RecordError if fault is missing; other fields are optional (older bags)."""
+        values = _object(text)
+        if not isinstance(values.get("fault"), str):
+            raise RecordError("a fault event needs a fault name")
+        wall_time = _finite(values.get("wall_time"))
+        return cls(
+            fault=values["fault"], settings=values.get("settings") if isinstance(values.get("settings"), dict) else {},
+            sim_time=_finite(values.get("sim_time")),
+            sim_step=_int(values.get("sim_step")),
+            wall_time=wall_time if wall_time is not None else math.nan,
+            source=str(values.get("source", "parameter")),
+            sim_parameters=values.get("sim_parameters") if isinstance(values.get("sim_parameters"), Mapping) else {},
+        )
+
+
+# ---- service calls from a probe node ---------------------------------------------------------
+
+
+class ServiceError(RuntimeError):
+    """A service that is not there or did not answer in time."""
+
+
+def call_service(client: Any, request: Any, spin: Callable[[float], None], timeout: float = 10.0) -> Any:
+    """Call a service from a node that spins itself (the main job, tests, benches) and return the answer.
+
+    `spin(seconds)` handles the node's callbacks for up to that long. ServiceError when the service
+    does not appear or answer within `timeout` s each (the request is then withdrawn).
+    """
+    deadline = time.monotonic() + timeout
+    while not client.service_is_ready():
+        if time.monotonic() > deadline:
+            raise ServiceError(f"{client.srv_name} is not available")
+        spin(0.1)
+    future = client.call_async(request)
+    deadline = time.monotonic() + timeout
+    while not future.done() and time.monotonic() < deadline:
+        spin(0.1)
+    if future.result() is None:
+        client.remove_pending_request(future)
+        raise ServiceError(f"{client.srv_name} did not answer within {timeout:.0f} s")
+    return future.result()
