@@ -15,7 +15,7 @@ ROS_MODULES = ("rclpy", "rcl_interfaces", "std_msgs", "sensor_msgs", "geometry_m
 ROS_FREE = ("sim_bridge/arm.py", "sim_bridge/faults.py", "sim_bridge/physics.py", "winflow_ros/task.py",
             "winflow_ros/gym_env.py", "winflow_ros/online.py", "winflow_ros/analysis.py",
             "winflow_ros/fault_schedule.py", "winflow_ros/flownets", "winflow_ros/benchmark",
-            "winflow_common/validation.py", "winflow_common/atomic_file.py", "winflow_common/graph.py")
+            "winflow_common/validation.py", "winflow_common/atomic_file.py")
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -51,3 +51,14 @@ def test_the_cores_import_no_ros():
                  for path in paths for module in sorted(imported_modules(path))
                  if module.split(".")[0] in ROS_MODULES]
     assert offending == []
+
+
+def test_the_cores_load_no_ros_when_imported():
+    """The AST rule sees direct imports; this sees what importing the cores pulls in (graph.qos imports rclpy late)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, winflow_ros.online, winflow_ros.analysis, winflow_ros.gym_env, winflow_common.graph; "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & set(%r)))" % (ROS_MODULES,))
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert result.stdout.strip() == "[]"
