@@ -105,7 +105,7 @@ def test_a_ray_sweep_gives_the_results_of_a_local_sweep(ray_head, tmp_path):
     on_ray = run_benchmark(*SWEEP, "--ray-address", ray_head, "--out", str(tmp_path / "ray"))
     assert on_ray.returncode == 0, on_ray.stdout + on_ray.stderr
     assert f"running on Ray cluster {ray_head}" in on_ray.stdout
-    assert "(execute_run pid=" in on_ray.stdout  # progress lines forwarded from the Ray workers
+    assert "(execute_chain pid=" in on_ray.stdout  # progress lines forwarded from the Ray workers
     local = run_benchmark(*SWEEP, "--workers", "2", "--out", str(tmp_path / "local"))
     assert local.returncode == 0, local.stdout + local.stderr
     for run_id in RUN_IDS:
