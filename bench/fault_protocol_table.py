@@ -1,0 +1,99 @@
+"""Prints the fault-protocol table of benchmark runs: per method and fault, seed means, and paired differences.
+
+    .venv/bin/python bench/fault_protocol_table.py RESULTS_DIR [RESULTS_DIR ...]
+
+RESULTS_DIR is a benchmark --out folder (its runs/*.json and *.csv); several folders are read as one
+set. For each fault condition and method: the normal-phase final performance (last 20 evaluations
+before the switch), the return at the switch (the carried-over policy on the broken arm), 10k steps
+after it, the fault-phase final performance (last 20), its sample efficiency and the sampled
+training return at the end (flow methods), each as the mean over seeds with the per-seed values.
+Then every pair of methods, paired by seed: the mean difference of the fault-phase final
+performance with a 95 % percentile-bootstrap interval over seeds.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from winflow_ros.benchmark.spec import CONDITIONS  # noqa: E402
+
+AFTER_SWITCH = 10_000  # env steps after the switch of the "10k after" column
+
+
+def load_runs(folders: list[Path]) -> list[dict]:
+    runs = []
+    for folder in folders:
+        for path in sorted((folder / "runs").glob("*.json")):
+            summary = json.loads(path.read_text())
+            with open(path.with_suffix(".csv"), newline="") as stream:
+                summary["rows"] = [{k: float(v) if k not in ("phase",) else v for k, v in row.items()}
+                                   for row in csv.DictReader(stream)]
+            runs.append(summary)
+    return runs
+
+
+def fault_value(run: dict, phase_step: int) -> float:
+    (row,) = [r for r in run["rows"] if r["phase"] == "fault" and int(r["phase_step"]) == phase_step]
+    return row["eval_mean"]
+
+
+def cell(values: list[float | None]) -> str:
+    present = [v for v in values if v is not None]
+    if not present:
+        return ""
+    spread = f" ± {statistics.stdev(present):.2f}" if len(present) > 1 else ""
+    return f"{statistics.fmean(present):.2f}{spread} ({', '.join(f'{v:.2f}' for v in present)})"
+
+
+def bootstrap(differences: np.ndarray, resamples: int = 10_000) -> tuple[float, float]:
+    draws = np.random.default_rng(0).choice(differences, size=(resamples, differences.size)).mean(axis=1)
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("folders", nargs="+", type=Path)
+    runs = load_runs(parser.parse_args().folders)
+    for condition in [c for c in CONDITIONS if c != "normal"]:
+        members = [run for run in runs if run["condition"] == condition]
+        if not members:
+            continue
+        methods = sorted({run["method"] for run in members})
+        print(f"\n### {condition}\n")
+        print("| method | seeds | normal phase, final (last 20) | at the switch | 10k after | fault final (last 20)"
+              " | sample efficiency after the switch | sampled return at the end |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+        for method in methods:
+            own = sorted((run for run in members if run["method"] == method), key=lambda run: run["seed"])
+            efficiency = [run["metrics"]["sample_efficiency_steps"] for run in own]
+            print(f"| {method} | {', '.join(str(run['seed']) for run in own)}"
+                  f" | {cell([run['normal_phase_metrics']['final_mean'] for run in own])}"
+                  f" | {cell([fault_value(run, 0) for run in own])}"
+                  f" | {cell([fault_value(run, AFTER_SWITCH) for run in own])}"
+                  f" | {cell([run['metrics']['final_mean'] for run in own])}"
+                  f" | {', '.join('not stabilised' if e is None else str(e) for e in efficiency)}"
+                  f" | {cell([run['counters'].get('sampled_return') for run in own])} |")
+        print("\nPaired by seed, fault final performance (95 % bootstrap interval over seeds):\n")
+        finals = {(run["method"], run["seed"]): run["metrics"]["final_mean"] for run in members}
+        for first, second in itertools.combinations(methods, 2):
+            seeds = sorted(seed for method, seed in finals if method == first and (second, seed) in finals)
+            if len(seeds) < 2:
+                continue
+            differences = np.array([finals[first, seed] - finals[second, seed] for seed in seeds])
+            low, high = bootstrap(differences)
+            print(f"- {first} - {second}: {differences.mean():+.2f} [{low:+.2f}, {high:+.2f}] over seeds {seeds}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
