@@ -9,6 +9,7 @@ import torch
 
 from winflow_ros.flownets.losses import (
     FlowBatch,
+    SoftFlowSettings,
     flow_matching_loss,
     flow_reward,
     local_soft_value,
@@ -161,8 +162,8 @@ def test_soft_flow_matching_loss_equals_a_loop_over_states_and_edges(inflow_edge
     for discount in (1.0, 0.9):
         generator = torch.Generator().manual_seed(5)
         replay = torch.Generator().set_state(generator.get_state())
-        loss = soft_flow_matching_loss(flow, target, retrieval, batch, beta, discount, cost, K, K + 1, generator,
-                                       inflow_edges)
+        settings = SoftFlowSettings(beta, discount, cost, K, K + 1, inflow_edges)
+        loss = soft_flow_matching_loss(flow, target, retrieval, batch, settings, generator)
         parent_u = torch.rand((size, length, K, 1), generator=replay) * 2.0 - 1.0
         child_u = torch.rand((size, length, K + 1, 1), generator=replay) * 2.0 - 1.0
 
@@ -202,7 +203,8 @@ def test_soft_flow_matching_loss_trains_f_only():
     ones = torch.ones(1, 2, dtype=torch.bool)
     batch = FlowBatch(torch.zeros(1, 2, 2), torch.zeros(1, 2, 1), torch.ones(1, 2, 2), torch.zeros(1, 2, 1),
                       -torch.ones(1, 2), torch.ones(1, 2), torch.tensor([[False, True]]), ones)
-    loss = soft_flow_matching_loss(flow, target, retrieval, batch, 100.0, 0.99, 1.0, 4, 4, torch.Generator().manual_seed(0))
+    loss = soft_flow_matching_loss(flow, target, retrieval, batch, SoftFlowSettings(100.0, 0.99, 1.0, 4, 4),
+                                   torch.Generator().manual_seed(0))
     loss.backward()
     assert torch.isfinite(loss) and loss.item() > 100.0
     assert all(torch.isfinite(p.grad).all() for p in flow.parameters())

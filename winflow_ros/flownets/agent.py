@@ -33,7 +33,7 @@ from winflow_ros.flownets import checkpoint
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.config import RUNTIME_FIELDS, VARIANT_TABLE, WINFlowNetsConfig
 from winflow_ros.flownets.losses import (
-    FlowBatch, flow_matching_loss, flow_reward, retrieval_loss, soft_flow_matching_loss,
+    FlowBatch, SoftFlowSettings, flow_matching_loss, flow_reward, retrieval_loss, soft_flow_matching_loss,
 )
 from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork, matmul_precision
 from winflow_common.validation import finite_vector
@@ -365,9 +365,7 @@ class WINFlowNetsAgent:
         config = self.config
         if config.flow_reward == "exp_return":
             return soft_flow_matching_loss(
-                self.flow, self.target_flow, self.retrieval, batch, config.flow_beta, config.discount,
-                config.control_cost, config.flow_actions, config.outflow_actions, self._act_rng, config.inflow_edges,
-                config.outflow_local_actions, config.outflow_local_width,
+                self.flow, self.target_flow, self.retrieval, batch, SoftFlowSettings.from_config(config), self._act_rng,
             )
         reward = flow_reward(
             config.flow_reward, batch.reward, batch.distance, batch.terminal,

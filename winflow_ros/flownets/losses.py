@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -156,20 +157,33 @@ def local_soft_value(
     return torch.logsumexp(beta * target_flow(next_obs.unsqueeze(2), actions) + log_weights, dim=-1) / beta
 
 
+@dataclass(frozen=True)
+class SoftFlowSettings:
+    """The exp_return flow loss's settings: the WINFlowNetsConfig fields of the same meaning."""
+
+    beta: float  # flow_beta
+    discount: float
+    control_cost: float
+    parent_actions: int  # flow_actions: G's parents K per state
+    child_actions: int  # outflow_actions: uniform child actions beside a_{t+1}
+    inflow_edges: str = "retrieved"
+    local_actions: int = 0  # outflow_local_actions
+    local_width: float = 0.2  # outflow_local_width
+
+    @classmethod
+    def from_config(cls, config: Any) -> SoftFlowSettings:
+        return cls(config.flow_beta, config.discount, config.control_cost, config.flow_actions,
+                   config.outflow_actions, config.inflow_edges, config.outflow_local_actions,
+                   config.outflow_local_width)
+
+
 def soft_flow_matching_loss(
     flow: FlowNetwork,
     target_flow: FlowNetwork,
     retrieval: RetrievalNetwork,
     batch: FlowBatch,
-    beta: float,
-    discount: float,
-    control_cost: float,
-    flow_actions: int,
-    outflow_actions: int,
+    settings: SoftFlowSettings,
     generator: torch.Generator,
-    inflow_edges: str = "retrieved",
-    local_actions: int = 0,
-    local_width: float = 0.2,
 ) -> torch.Tensor:
     """Flow matching for the trajectory reward R(tau) = exp(beta * discounted return), in reward units.
 
@@ -192,16 +206,17 @@ def soft_flow_matching_loss(
     soft Q-learning); "per_edge": every parent edge matched to the outflow on its own (G as a model
     that adds K edges of data).
     """
+    beta, discount, inflow_edges = settings.beta, settings.discount, settings.inflow_edges
     obs, action, next_obs = batch.obs, batch.action, batch.next_obs
     size, length, action_dim = action.shape
-    parent_actions = torch.rand((size, length, flow_actions, action_dim), generator=generator) * 2.0 - 1.0
-    child_actions = torch.rand((size, length, outflow_actions, action_dim), generator=generator) * 2.0 - 1.0
+    parent_actions = torch.rand((size, length, settings.parent_actions, action_dim), generator=generator) * 2.0 - 1.0
+    child_actions = torch.rand((size, length, settings.child_actions, action_dim), generator=generator) * 2.0 - 1.0
     has_next = ~batch.terminal & batch.mask
     with torch.no_grad():
-        if local_actions:
+        if settings.local_actions:
             soft_value = local_soft_value(
-                target_flow, next_obs, child_actions, batch.next_action, has_next, beta, local_actions, local_width,
-                generator,
+                target_flow, next_obs, child_actions, batch.next_action, has_next, beta, settings.local_actions,
+                settings.local_width, generator,
             )
         else:
             child_values = beta * target_flow(next_obs.unsqueeze(2), child_actions)           # (B, L, K)
@@ -209,7 +224,7 @@ def soft_flow_matching_loss(
             # The observed next action is a child edge only where the episode goes on.
             observed_child = torch.where(has_next, observed_child, torch.full_like(observed_child, -math.inf))
             edges = torch.cat([observed_child.unsqueeze(-1), child_values], dim=-1)
-            counts = outflow_actions + has_next.to(child_values.dtype)
+            counts = settings.child_actions + has_next.to(child_values.dtype)
             soft_value = (torch.logsumexp(edges, dim=-1) - torch.log(counts)) / beta
         if discount < 1.0:
             outflow = discount * soft_value
@@ -219,7 +234,7 @@ def soft_flow_matching_loss(
         return trajectory_loss(flow(obs, action) - batch.reward, outflow, batch.mask)
     with torch.no_grad():
         parents = retrieval(next_obs.unsqueeze(2), parent_actions)                            # (B, L, K, S)
-        parent_rewards = -batch.distance.unsqueeze(-1) - control_cost * (parent_actions**2).sum(-1)
+        parent_rewards = -batch.distance.unsqueeze(-1) - settings.control_cost * (parent_actions**2).sum(-1)
         edge_rewards = torch.cat([batch.reward.unsqueeze(-1), parent_rewards], dim=-1)      # (B, L, K+1)
     in_states = torch.cat([obs.unsqueeze(2), parents], dim=2)
     in_actions = torch.cat([action.unsqueeze(2), parent_actions], dim=2)
