@@ -99,10 +99,11 @@ class _RayExecutor:
         import ray  # only a Ray sweep needs it
 
         import sim_bridge
+        import winflow_common
         import winflow_ros
 
         # Ship this checkout's packages to the workers, so the cluster runs the same code as this driver.
-        modules = [str(Path(package.__file__).resolve().parent) for package in (winflow_ros, sim_bridge)]
+        modules = [str(Path(package.__file__).resolve().parent) for package in (winflow_common, sim_bridge, winflow_ros)]
         ray.init(
             address=address,
             runtime_env={"py_modules": modules, "excludes": ["__pycache__", "*.pyc"]},
