@@ -228,5 +228,5 @@ class FaultSpec:
 
     def joint_ranges(self) -> dict[str, tuple[float, float] | None]:
         """Range per arm joint under this fault; None means the joint's own range (joint0: unlimited)."""
-        return {joint: validate_joint_range(joint, self.knob_values()[f"joint_range.{joint}"])
-                for joint in JOINT_NAMES}
+        values = self.knob_values()
+        return {joint: validate_joint_range(joint, values[f"joint_range.{joint}"]) for joint in JOINT_NAMES}

@@ -49,6 +49,11 @@ CHECKPOINT_EVERY = 100  # episodes between the policy's periodic checkpoints (50
 STALL_TIMEOUT = 180.0  # s without a finished episode before the run counts as stuck
 PROGRESS_PERIOD = 10.0  # s between two progress lines at most
 DEFAULT_STEPS = 30_000  # F acts from 2k steps and is well off the zero-torque level by the fault at 15k
+# The services this job calls, on the nodes of graph.NODES.
+FAULT_SERVICE = f"/{graph.NODE['fault_injector'].name}/set_parameters"
+PAUSE_SERVICE = f"/{graph.NODE['sim'].name}/pause"
+MATCHED_SERVICE = f"/{graph.NODE['recorder'].name}/matched_publishers"
+SAVE_SERVICE = f"/{graph.NODE['policy'].name}/save_checkpoint"
 
 
 class RunError(RuntimeError):
@@ -152,10 +157,10 @@ class Monitor:
         self.fault_events: list[FaultEventRecord] = []
         self.node.create_subscription(String, graph.EPISODES.name, self._on_episode, 100)
         self.node.create_subscription(String, graph.FAULT_EVENTS.name, self._on_fault_event, qos(graph.FAULT_EVENTS))
-        self._set_parameters = self.node.create_client(SetParameters, f"/{graph.NODE['fault_injector'].name}/set_parameters")
-        self._pause = self.node.create_client(SetBool, f"/{graph.NODE['sim'].name}/pause")
-        self._matched = self.node.create_client(Trigger, f"/{graph.NODE['recorder'].name}/matched_publishers")
-        self._save = self.node.create_client(Trigger, f"/{graph.NODE['policy'].name}/save_checkpoint")
+        self._set_parameters = self.node.create_client(SetParameters, FAULT_SERVICE)
+        self._pause = self.node.create_client(SetBool, PAUSE_SERVICE)
+        self._matched = self.node.create_client(Trigger, MATCHED_SERVICE)
+        self._save = self.node.create_client(Trigger, SAVE_SERVICE)
 
     def _on_episode(self, msg) -> None:
         self.episodes.append(EpisodeRecord.from_json(msg.data))
@@ -168,18 +173,6 @@ class Monitor:
         rclpy.spin_once(self.node, timeout_sec=seconds)
         if self._stop_request:
             raise Interrupted(self._stop_request.name)
-
-    @property
-    def matched_service(self) -> str:
-        return self._matched.srv_name
-
-    @property
-    def pause_service(self) -> str:
-        return self._pause.srv_name
-
-    @property
-    def fault_service(self) -> str:
-        return self._set_parameters.srv_name
 
     def service_ready(self, service: str) -> bool:
         return any(name == service for name, _ in self.node.get_service_names_and_types())
@@ -359,13 +352,13 @@ def run(args: argparse.Namespace) -> int:
             recorder.start(env)
             started.append(recorder)
             # Its service comes up after its subscriptions: then it is ready to record.
-            wait_for("the recorder", lambda: monitor.service_ready(monitor.matched_service), monitor, started)
+            wait_for("the recorder", lambda: monitor.service_ready(MATCHED_SERVICE), monitor, started)
             print(f"[main_job] recorder is up, writing {bag}")
             for name in ("sim", "fault_injector"):
                 children[name].start(env)
                 started.append(children[name])
-            wait_for("the sim and the fault injector", lambda: monitor.service_ready(monitor.pause_service)
-                     and monitor.service_ready(monitor.fault_service), monitor, started)
+            wait_for("the sim and the fault injector", lambda: monitor.service_ready(PAUSE_SERVICE)
+                     and monitor.service_ready(FAULT_SERVICE), monitor, started)
             # The paused sim holds the run until the recorder has matched every publisher of it.
             monitor.pause_sim(True)
             children["policy"].start(env)

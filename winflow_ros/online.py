@@ -64,7 +64,6 @@ class OnlineSettings:
 
     realtime: bool
     sim_timeout: float  # wall s without a state before the sim counts as gone
-    training: bool = True
     eval_every_episodes: int = 10
     log_every_episodes: int = 10
     checkpoint_every_episodes: int = 0
@@ -172,7 +171,6 @@ class OnlineLoop:
         self.discarded_episodes = 0
         self.resent_commands = 0
         self._last_command_at = -math.inf
-        self.finished_episodes = 0  # all episodes this node completed (pretrain ones too)
         self._reported_episodes = 0  # training and act-only episodes: the progress-line cadence (not evaluations)
         self._dual_episodes = 0  # dual-phase episodes completed (training and evaluation): the evaluation cadence
         self._recent_returns: deque[float] = deque(maxlen=10)  # of training episodes
@@ -304,7 +302,7 @@ class OnlineLoop:
                     self._staged_fresh = False
                 phase = self._staged_phase
         every_eval = self.settings.eval_every_episodes
-        training = self.settings.training
+        training = self._agent.training
         # Warm-up and pretrain act uniformly by design: only a dual-phase policy is worth evaluating.
         evaluation = (phase == "dual" and training and every_eval > 0
                       and (self._dual_episodes + 1) % every_eval == 0)
@@ -435,7 +433,6 @@ class OnlineLoop:
             if (every > 0 and agent.training and episode.training and not episode.evaluation
                     and agent.episodes % every == 0):
                 self._periodic_checkpoint(agent)
-        self.finished_episodes += 1
         trained = not episode.evaluation and episode.training
         if episode.evaluation:
             self._last_eval_return = episode.episode_return
@@ -487,7 +484,6 @@ class OnlineLoop:
             if config is not None:
                 self._agent.config = config
             if training is not None:
-                self.settings.training = training
                 self._agent.set_training(training)
 
     def _periodic_checkpoint(self, agent: WINFlowNetsAgent) -> None:
@@ -520,7 +516,7 @@ class OnlineLoop:
         """
         path = self.settings.checkpoint_path
         # Reading and checking the file needs no lock: the running agent goes on meanwhile.
-        loaded = fitting_agent(path, config, self.settings.training)
+        loaded = fitting_agent(path, config, self._agent.training)
         with self._agent_lock:
             self._agent = loaded
             self._agent_generation += 1

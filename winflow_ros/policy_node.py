@@ -38,7 +38,7 @@ STATE_TOPICS = (graph.JOINT_STATES, graph.TARGET, graph.FINGERTIP)
 WATCHDOG_PERIOD = 0.25  # s (wall)
 DIAGNOSTICS_PERIOD = 1.0  # s (wall)
 WARNING_PERIOD = 5.0  # s (wall) between two repeats of one warning
-RUNTIME_NODE_FIELDS = ("training", "eval_every_episodes", "log_every_episodes", "checkpoint_every_episodes")
+RUNTIME_NODE_FIELDS = ("eval_every_episodes", "log_every_episodes", "checkpoint_every_episodes")
 
 
 def checkpoint_directory(value: str, node_name: str) -> Path:
@@ -181,7 +181,7 @@ class PolicyNode(Node):
         """Post-set: hand validated values to the loop and the agent."""
         values = {p.name: p.value for p in parameters}
         settings = self._loop.settings
-        for name in ("eval_every_episodes", "log_every_episodes", "checkpoint_every_episodes"):
+        for name in RUNTIME_NODE_FIELDS:
             if name in values:
                 setattr(settings, name, values[name])
         if "checkpoint_dir" in values:
