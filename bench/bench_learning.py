@@ -48,7 +48,7 @@ from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
 
 DEFAULTS = Path(__file__).resolve().parents[1] / "config" / "winflownets.yaml"
 STATE_DIM, ACTION_DIM = task.OBSERVATION_SIZE, task.ACTION_SIZE
-EVAL_SEED = 1_000_000  # evaluation episodes reset with EVAL_SEED + i: the same targets for every config
+EVAL_SEED = task.EVAL_SEED  # evaluation episodes reset with EVAL_SEED + i: the same targets for every config
 
 
 def default_config() -> WINFlowNetsConfig:
@@ -56,7 +56,9 @@ def default_config() -> WINFlowNetsConfig:
 
 
 def parse_value(text: str) -> Any:
-    """A field value from the command line: int, float or string."""
+    """A field value from the command line: true/false, int, float or string."""
+    if text in ("true", "false"):
+        return text == "true"
     for kind in (int, float):
         try:
             return kind(text)

@@ -49,3 +49,16 @@ buffer_capacity: 1000000        # transitions per replay buffer
 warmup_steps: 2000              # winflownets, winflownets_v2
 pretrain_steps: 10000           # cflownets: uniform-action transitions for G's own data set
 pretrain_updates: 2000          # cflownets: G updates before it is frozen
+
+# fault detection on G's error (CUSUM) and the reaction to a detection (docs/learning.md, "Adapting to faults")
+detector_threshold: 8.0         # CUSUM threshold, in spreads of the log G error of a fresh episode
+detector_drift: 1.0             # CUSUM drift per episode, in spreads (below 3)
+reaction: true                # react to a detection (false: detect only)
+adapt_steps: 5000               # env steps of reaction after a detection (0: none)
+adapt_recent_fraction: 0.5      # share of each F and G batch drawn from the transitions since the change
+adapt_target_rate: 0.005        # Polyak rate of F's outflow copy while reacting
+adapt_retrieval_updates: 50     # G updates per episode while reacting (a short G warm-up on the new arm)
+adapt_retrieval_recent_fraction: 1.0  # share of each G batch drawn from the transitions since the change
+adapt_replace_stale_edges: false # steps from before the change: G's retrieved parents instead of the observed edge
+adapt_sampling_temperature: 1.0 # training actions drawn from softmax(beta F / this) while reacting (1: as always)
+adapt_flow_updates_per_episode: 50  # F updates per episode while reacting

@@ -55,6 +55,10 @@ def test_the_fault_phase_continues_with_the_normal_phase_buffer(method):
     if method.startswith(("winflownets", "cflownets")):  # the sampled return of the last dual episodes
         counters = result["counters"]
         assert 0 < counters["sampled_episodes"] <= 20 and -200 < counters["sampled_return"] < 0
+        # The flow methods' fault monitor: its detections (none in these few episodes, before its baseline is set).
+        assert result["detections"] == []
+    else:
+        assert result["detections"] is None  # no detector
 
 
 def test_ppo_has_no_replay_buffer_to_carry():
@@ -95,6 +99,7 @@ def test_a_resumed_run_gives_the_records_of_an_uninterrupted_one(tmp_path, metho
     assert resumed["timing"]["sessions"] == 2
     assert without_wall_time(resumed["records"]) == without_wall_time(straight["records"])
     assert resumed["counters"] == straight["counters"]  # the sampled returns are carried in the checkpoint
+    assert resumed["detections"] == straight["detections"]
 
 
 @pytest.mark.parametrize("method", ["winflownets", "sac"])

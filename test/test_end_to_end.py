@@ -16,7 +16,7 @@ from ros_helpers import REPO_ROOT, ros_env
 
 pytestmark = [pytest.mark.ros_graph, pytest.mark.slow]
 
-STEPS, WARMUP = 1500, 500
+STEPS, WARMUP = 2000, 500
 
 
 def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
@@ -46,32 +46,33 @@ def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
             elif connection.topic == "/diagnostics":
                 sim_status += [{kv.key: kv.value for kv in s.values}
                                for s in msg.status if s.name.startswith("reacher_sim")]
-    # Every training episode from the first on, warm-up then dual training, to the budget; every 10th
-    # dual-phase episode (config/policy.yaml) is an evaluation episode that adds no env steps.
+    # Every training episode from the first on, warm-up then dual training, to the budget; after every 20
+    # dual-phase training episodes (config/policy.yaml) a round of 5 evaluation episodes that add no env steps.
     training = [e for e in episodes if not e["evaluation"]]
     assert [e["env_steps"] for e in training] == list(range(50, STEPS + 1, 50))
     phases = [e["phase"] for e in training]
     assert phases == ["warmup"] * (WARMUP // 50) + ["dual"] * ((STEPS - WARMUP) // 50)
     evaluation = [e for e in episodes if e["evaluation"]]
-    assert [(e["phase"], e["env_steps"]) for e in evaluation] == [("dual", WARMUP + 450), ("dual", WARMUP + 900)]
+    assert [(e["phase"], e["env_steps"], e["evaluation_round"], e["evaluation_index"]) for e in evaluation] == [
+        ("dual", WARMUP + 1000, 1, index) for index in range(5)]
     # The switch reached the sim: the injector confirmed it, the sim's own diagnostics show the damage.
     assert [f["fault"] for f in faults] == ["none", "actuator_damage"]
     assert sim_status[0]["fault_active"] == "false" and sim_status[-1]["fault_active"] == "true"
     assert json.loads(sim_status[-1]["actuator_scale"]) == [0.25, 0.25]
 
     report = (out / "report.md").read_text()
-    assert "| warmup | 0 - 500 |" in report and "| dual | 500 - 1500 |" in report
+    assert "| warmup | 0 - 500 |" in report and "| dual | 500 - 2000 |" in report
     row = next(line for line in report.splitlines() if line.startswith("| 1 | actuator_damage"))
-    # One fault step everywhere: the console's switch, the report, summary.json (the episode that reached 750).
-    assert "fault 'actuator_damage' switched on at 750 env steps" in result.stdout
-    assert int(row.split("|")[3]) == 750 and json.loads((out / "summary.json").read_text())["fault_step"] == 750
-    assert "[main_job] fault actuator_damage at 750 steps" in result.stdout
+    # One fault step everywhere: the console's switch, the report, summary.json (the episode that reached 1000).
+    assert "fault 'actuator_damage' switched on at 1000 env steps" in result.stdout
+    assert int(row.split("|")[3]) == 1000 and json.loads((out / "summary.json").read_text())["fault_step"] == 1000
+    assert "[main_job] fault actuator_damage at 1000 steps" in result.stdout
     assert "[ERROR]" not in (out / "logs" / "fault_injector.log").read_text()  # it waited for the sim
     run_json = (out / "run.json").read_text()
     assert str(REPO_ROOT) + os.sep not in run_json  # repository paths are relative
-    assert "- episodes: 30, env steps: 1500, evaluation episodes: 2" in report
-    assert "Mean return of the last 2 evaluation episodes" in report
-    assert "python -m winflow_ros.main_job --steps 1500" in report
+    assert "- episodes: 40, env steps: 2000, evaluation episodes: 5" in report
+    assert "Mean return of the last 1 evaluation rounds" in report  # one round of 5 fixed-target episodes
+    assert "python -m winflow_ros.main_job --steps 2000" in report
     assert (out / "learning_curve.png").read_bytes().startswith(b"\x89PNG")
     assert json.loads((out / "run.json").read_text())["fault_step"] == STEPS // 2
     assert {p.name for p in (out / "logs").iterdir()} == {"recorder.log", "sim.log", "fault_injector.log",

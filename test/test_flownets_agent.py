@@ -295,3 +295,39 @@ def test_evaluate_reports_mean_and_std_of_deterministic_returns():
     assert agent.env_steps == 0 and agent.buffer_size == 0
     with pytest.raises(ValueError, match="episodes"):
         evaluate(make_env(), agent, episodes=0)
+
+
+def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(tmp_path):
+    """G's error on each fresh dual episode feeds the fault monitor; a detection starts the reaction's batch plan."""
+    # A G as the default's and a smaller F (about 20 s): G must be a usable inverse model of the arm.
+    config = WINFlowNetsConfig(
+        seed=4, flow_hidden=64, flow_updates_per_episode=10, flow_batch_size=64, candidate_actions=256,
+        buffer_capacity=10_000, warmup_steps=1_000, matmul_precision="ieee",
+        adapt_steps=1_000, adapt_recent_fraction=0.5, adapt_target_rate=0.05, adapt_retrieval_updates=20,
+    )
+    agent = WINFlowNetsAgent(config, 10, 2)
+    env = make_env(seed=4)
+    while agent.env_steps < 5_000:
+        run_episode(env, agent)
+    assert agent.detections == []  # warm-up and 4000 dual steps on the intact arm: no alarm
+    env.set_fault("actuator_damage")
+    while not agent.detections and agent.env_steps < 6_000:
+        run_episode(env, agent)
+        if agent.detections:
+            assert agent.last_detection == agent.detections[0]
+    (detection,) = agent.detections
+    assert detection["kind"] == "change" and detection["env_step"] - 5_000 <= 1_000
+    assert 4_500 <= detection["change_step"] <= detection["env_step"]
+    plan = agent.monitor.plan(agent.config, agent.env_steps, agent.flow_buffer.size)
+    assert plan.recent_window == agent.env_steps - detection["change_step"]
+    assert (plan.target_update_rate, plan.retrieval_updates) == (0.05, 20)
+    # The reaction switched off at runtime: the same detection, uniform batches and the usual rates.
+    agent.config = agent.config.replace(reaction=False)
+    plan = agent.monitor.plan(agent.config, agent.env_steps, agent.flow_buffer.size)
+    assert (plan.recent_window, plan.target_update_rate, plan.retrieval_updates) == (0, 0.005, 10)
+    # Detections and the detector's state survive a checkpoint.
+    agent.save(tmp_path / "agent.ckpt")
+    loaded = WINFlowNetsAgent.load(tmp_path / "agent.ckpt")
+    assert loaded.detections == agent.detections
+    assert loaded.monitor.state_dict()["change"] == agent.monitor.state_dict()["change"]
+    assert loaded.monitor.reference is not None

@@ -129,3 +129,25 @@ def test_state_dict_round_trip_continues_identically():
     assert all(np.array_equal(getattr(first, name), getattr(second, name)) for name in first.__dataclass_fields__)
     with pytest.raises(ValueError, match="capacity"):
         EpisodeReplayBuffer(11, state_dim=3, action_dim=1).load_state_dict(original.state_dict())
+
+
+def test_recent_share_of_a_batch_comes_from_the_newest_transitions_only():
+    buffer = EpisodeReplayBuffer(300, 3, 1)
+    _fill(buffer, [50] * 8)  # 400 transitions written into 300 slots: the ring has wrapped
+    rng = np.random.default_rng(0)
+    newest = {(7.0, float(step)) for step in range(50)} | {(6.0, float(step)) for step in range(40, 50)}  # the last 60
+    obs, _, _ = buffer.sample_transitions(1000, rng, recent=60, recent_count=400)
+    drawn = [tuple(float(v) for v in row[:2]) for row in obs]
+    assert set(drawn[600:]) <= newest  # the recent share sits at the batch's end
+    assert len(set(drawn[:600]) - newest) > 100  # the rest spans the whole ring
+    steps = buffer.sample_steps(100, rng, recent=60, recent_count=100)
+    assert {tuple(float(v) for v in row[0, :2]) for row in steps.obs} <= newest
+    last_obs, _, _ = buffer.last_transitions(50)
+    assert [tuple(float(v) for v in row[:2]) for row in last_obs] == [(7.0, float(step)) for step in range(50)]
+    with pytest.raises(ValueError):
+        buffer.sample_transitions(10, rng, recent=301, recent_count=5)
+    with pytest.raises(ValueError):
+        buffer.last_transitions(301)
+    # Without a recent share the draws are exactly the uniform sampler's.
+    first, second = np.random.default_rng(7), np.random.default_rng(7)
+    assert np.array_equal(buffer.sample_transitions(64, first)[0], buffer.sample_transitions(64, second, recent=60)[0])

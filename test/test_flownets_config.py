@@ -47,6 +47,17 @@ BAD_VALUES = {
     "warmup_steps": [-1, 1.0],
     "pretrain_steps": [0],
     "pretrain_updates": [-1],
+    "detector_threshold": [0, -1.0, float("nan")],
+    "detector_drift": [0, 3.0, 5.0],
+    "reaction": ["yes", 1, None],
+    "adapt_steps": [-1, 0.5],
+    "adapt_recent_fraction": [-0.1, 1.5],
+    "adapt_target_rate": [0, 1.5],
+    "adapt_retrieval_updates": [-1, 2.0],
+    "adapt_retrieval_recent_fraction": [-0.5, 2.0],
+    "adapt_replace_stale_edges": ["true", 0],
+    "adapt_sampling_temperature": [0.5, 0, 101.0],
+    "adapt_flow_updates_per_episode": [-1, 1.5],
 }
 
 

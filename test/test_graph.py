@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from winflow_common.graph import NODES, TOPICS, EpisodeRecord, FaultEventRecord, RecordError
+from winflow_common.graph import NODES, TOPICS, AdaptationRecord, EpisodeRecord, FaultEventRecord, RecordError
 
 
 def test_an_episode_record_round_trips_through_its_json():
@@ -36,6 +36,24 @@ def test_a_fault_event_round_trips_and_needs_a_fault_name():
     assert FaultEventRecord.from_json(event.to_json()) == event
     with pytest.raises(RecordError, match="fault name"):
         FaultEventRecord.from_json('{"settings": {}}')
+
+
+def test_an_evaluation_round_episode_keeps_its_round_and_index():
+    record = EpisodeRecord(episode=7, env_steps=350, episode_return=-8.0, phase="dual", evaluation=True,
+                           evaluation_round=3, evaluation_index=4, wall_time=1.0)
+    assert EpisodeRecord.from_json(record.to_json()) == record
+    assert "evaluation_round" not in json.loads(EpisodeRecord(1, 50, -9.0, "dual").to_json())
+
+
+def test_an_adaptation_record_round_trips_and_needs_a_kind_and_a_step():
+    record = AdaptationRecord(kind="change", env_step=15250, change_step=15000, signal=0.047, baseline=0.0021,
+                              statistic=8.6, reacting_until=20250, sim_time=318.5, wall_time=2.0)
+    assert AdaptationRecord.from_json(record.to_json()) == record
+    for text in ('{"env_step": 5}', '{"kind": "change"}', '{"kind": "change", "env_step": "5"}', "[]"):
+        with pytest.raises(RecordError):
+            AdaptationRecord.from_json(text)
+    older = AdaptationRecord.from_json('{"kind": "revert", "env_step": 900}')
+    assert (older.change_step, older.reacting_until, older.sim_time) == (900, 900, None) and math.isnan(older.signal)
 
 
 def test_node_and_topic_names_are_unique():

@@ -34,18 +34,21 @@ class Ports:
     service_ready: bool = True
     commands: list = field(default_factory=list)
     resets: int = 0
+    reset_seeds: list = field(default_factory=list)
     abandoned: int = 0
     records: list = field(default_factory=list)
     training_returns: list = field(default_factory=list)
     phases: list = field(default_factory=list)
+    adaptations: list = field(default_factory=list)
     logs: list = field(default_factory=list)
 
     def send_command(self, action):
         self.commands.append(np.asarray(action).copy())
 
-    def request_reset(self):
+    def request_reset(self, seed=None):
         if self.service_ready:
             self.resets += 1
+            self.reset_seeds.append(seed)
         return self.service_ready
 
     def abandon_reset(self):
@@ -57,6 +60,9 @@ class Ports:
 
     def publish_phase(self, phase):
         self.phases.append(phase)
+
+    def publish_adaptation(self, record):
+        self.adaptations.append(json.loads(record.to_json()))
 
     def log(self, level, message):
         self.logs.append((level, message))
@@ -164,14 +170,22 @@ def test_an_episode_is_50_commands_then_one_record_and_a_reset():
     assert ports.phases == ["warmup", "dual"] and loop.agent.phase == "dual"
 
 
-def test_every_nth_dual_episode_is_an_evaluation_that_is_neither_stored_nor_trained():
-    loop, ports, _, sim = make_loop(eval_every_episodes=2)
-    for _ in range(3):  # warm-up, dual, dual (the 2nd dual one is the evaluation)
+def test_evaluation_rounds_run_on_fixed_targets_and_are_neither_stored_nor_trained():
+    """After every 2 dual training episodes a round of 3 greedy episodes, reset with seeds eval_seed + i;
+    the first training episode after a round reseeds the sim's training stream."""
+    loop, ports, _, sim = make_loop(eval_every_episodes=2, eval_episodes=3, eval_seed=500)
+    for _ in range(8):  # warm-up, dual, dual, 3 evaluations, dual, dual
         sim.episode()
-    assert [r["evaluation"] for r in ports.records] == [False, False, True]
-    assert ports.records[2]["env_steps"] == ports.records[1]["env_steps"] == 2 * task.EPISODE_STEPS
-    assert ports.records[2]["buffer_size"] == 2 * task.EPISODE_STEPS
-    assert ports.training_returns[2] is None  # learning/episode_return carries training episodes only
+    assert [r["evaluation"] for r in ports.records] == [False, False, False, True, True, True, False, False]
+    assert [(r.get("evaluation_round"), r.get("evaluation_index")) for r in ports.records[3:6]] == [(1, 0), (1, 1), (1, 2)]
+    assert all(r["env_steps"] == 3 * task.EPISODE_STEPS for r in ports.records[2:6])
+    assert ports.records[5]["buffer_size"] == 3 * task.EPISODE_STEPS
+    assert ports.training_returns[3:6] == [None] * 3  # learning/episode_return carries training episodes only
+    # Resets: the first one, then one after each episode. The reset after episode 3 starts evaluation 0,
+    # the one after episode 6 reseeds the training stream, the one after episode 8 starts the next round.
+    seeds = ports.reset_seeds
+    assert seeds[:3] == [None, None, None] and seeds[3:6] == [500, 501, 502]
+    assert isinstance(seeds[6], int) and seeds[6] not in (500, 501, 502) and seeds[7:] == [None, 500]
 
 
 def test_with_training_off_episodes_act_only_and_nothing_is_stored():
@@ -316,3 +330,23 @@ def test_progress_lines_come_every_n_reported_episodes():
         sim.episode()
     progress = [message for level, message in ports.logs if message.startswith("episode ")]
     assert [line.split(" | ")[0] for line in progress] == ["episode 2", "episode 4"]
+
+
+def test_a_detection_is_published_logged_and_makes_the_diagnostics_warn():
+    """A hair-trigger detector (the sim's states are random here): the first change it declares goes out
+    on the adaptation port, as a warning line, and the diagnostics report the reaction while it lasts."""
+    config = TINY.replace(detector_threshold=0.05, detector_drift=0.01, adapt_steps=10_000)
+    loop, ports, _, sim = make_loop(config=config, eval_every_episodes=0)
+    while not ports.adaptations and len(ports.records) < 80:
+        sim.episode()
+    (record,) = ports.adaptations
+    agent = loop.agent
+    assert record["kind"] == "change" and record["env_step"] == agent.detections[0]["env_step"]
+    assert record["reacting_until"] == record["env_step"] + 10_000
+    assert record["sim_time"] == pytest.approx(ports.records[-1]["sim_time"])
+    # A detection needs a full baseline: the warm-up episode, then 40 dual episodes of history.
+    assert record["env_step"] >= (1 + 40) * task.EPISODE_STEPS
+    assert ports.warnings(f"change of the arm detected at env step {record['env_step']}")
+    problems, values = loop.diagnostics()
+    assert any("adapting to a change of the arm" in problem for problem in problems)
+    assert values["detections"] == "1" and values["last_detection"] == f"change at {record['env_step']}"

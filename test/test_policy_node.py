@@ -27,7 +27,13 @@ SIM_YAML = REPO / "config" / "sim.yaml"
 FAST = {"warmup_steps": 300, "candidate_actions": 100, "flow_actions": 8, "flow_hidden": 32, "flow_layers": 1,
         "retrieval_hidden": 32, "retrieval_layers": 1, "flow_batch_episodes": 4, "flow_updates_per_episode": 1,
         "retrieval_batch_size": 64, "retrieval_updates_per_episode": 2, "buffer_capacity": 20_000,
-        "log_every_episodes": 1, "sim_timeout": 1.0, "eval_every_episodes": 3}
+        "log_every_episodes": 1, "sim_timeout": 1.0, "eval_every_episodes": 3, "eval_episodes": 2}
+
+
+def round_pattern(count: int) -> list[bool]:
+    """Which of `count` dual-phase episodes are evaluations: 3 training ones, then a round of 2 (FAST)."""
+    period = FAST["eval_every_episodes"] + FAST["eval_episodes"]
+    return [i % period >= FAST["eval_every_episodes"] for i in range(count)]
 
 
 def ros_args(params_file: Path, overrides: dict[str, object]) -> list[str]:
@@ -144,8 +150,8 @@ def test_policy_learns_over_ros_saves_loads_and_survives_the_sim_going_away(tmp_
     with node_process("sim_bridge.sim_node", sim_args, log_path=tmp_path / "sim.log") as sim, \
             node_process("winflow_ros.policy_node", ros_args(POLICY_YAML, {**FAST, "checkpoint_dir": checkpoints}),
                          log_path=tmp_path / "policy.log") as policy:
-        # Warm-up (uniform actions, G trains), then dual training (F acts, F and G train), with every
-        # third dual-phase episode an evaluation episode (argmax of F, not stored, no update).
+        # Warm-up (uniform actions, G trains), then dual training (F acts, F and G train), with a round of
+        # two evaluation episodes (argmax of F on fixed targets, not stored, no update) after every third.
         probe.wait(lambda: sum(e["phase"] == "dual" for e in probe.episodes[:-1]) >= 7, 180, "dual-phase episodes")
         assert policy.poll() is None and sim.poll() is None
         warmup = [e for e in probe.episodes if e["phase"] == "warmup"]
@@ -153,7 +159,7 @@ def test_policy_learns_over_ros_saves_loads_and_survives_the_sim_going_away(tmp_
         assert warmup and warmup[-1]["env_steps"] == FAST["warmup_steps"]
         assert all(e["losses"]["flow_loss"] is None and e["losses"]["retrieval_loss"] > 0 for e in warmup)
         assert not any(e["evaluation"] for e in warmup)  # uniform by design in warm-up: nothing to evaluate
-        assert [e["evaluation"] for e in dual] == [(i + 1) % 3 == 0 for i in range(len(dual))]
+        assert [e["evaluation"] for e in dual] == round_pattern(len(dual))
         training = [e for e in probe.episodes if not e["evaluation"]]
         assert all(e["losses"]["flow_loss"] is not None for e in training if e["phase"] == "dual")
         steps = [e["env_steps"] for e in training]
@@ -164,7 +170,7 @@ def test_policy_learns_over_ros_saves_loads_and_survives_the_sim_going_away(tmp_
                 assert (evaluation["buffer_size"], evaluation["env_steps"], evaluation["episode"]) == \
                     (before["buffer_size"], before["env_steps"], before["episode"])
                 assert evaluation["losses"]["flow_loss"] is None and evaluation["losses"]["retrieval_loss"] is None
-                assert after["buffer_size"] == evaluation["buffer_size"] + 50
+                assert after["buffer_size"] == evaluation["buffer_size"] + (0 if after["evaluation"] else 50)
         assert all(-200 < e["return"] < 0 and e["sim_time"] > 0 for e in probe.episodes)
         probe.wait(lambda: len(probe.returns) >= len(training), 10, "episode returns")
         assert probe.returns[-len(training):] == [e["return"] for e in training]  # training returns only
@@ -366,7 +372,7 @@ def test_realtime_mode_keeps_acting_while_it_trains(tmp_path: Path, probe: Probe
         probe.wait(lambda: probe.diagnostics and probe.diagnostics[-1]["mode"] == "realtime", 10, "diagnostics")
         assert int(probe.diagnostics[-1]["latency_samples"]) > 200
     dual = [e for e in probe.episodes if e["phase"] == "dual"]
-    assert [e["evaluation"] for e in dual] == [(i + 1) % 3 == 0 for i in range(len(dual))]
+    assert [e["evaluation"] for e in dual] == round_pattern(len(dual))
     training = [e for e in probe.episodes if not e["evaluation"]]
     assert all(e["losses"]["flow_loss"] is not None for e in training if e["phase"] == "dual")
     steps = [e["env_steps"] for e in training]

@@ -52,14 +52,25 @@ def write_bag(path: Path, storage: StoragePlugin, records: list[tuple[str, float
     return path
 
 
+LEVELS = {"actuator_damage": -10.0, "reduced_rom": -10.0}  # the designed runs' fresh-learner levels
+
+
+def _detection(env_step: int, wall_time: float, kind: str = "change") -> str:
+    return json.dumps({"kind": kind, "env_step": env_step, "change_step": env_step - 100, "signal": 0.05,
+                       "baseline": 0.006, "statistic": 8.5, "reacting_until": env_step + 5000, "wall_time": wall_time})
+
+
 def designed_run() -> list[tuple[str, float, str]]:
     """100 episodes, one per second: warm-up to ep 20 (-40), dual (-10); damage after ep 50 (-25 for 10
-    episodes, back to -10); reduced_rom after ep 80 (-30 to the end: never recovers)."""
+    episodes, back to -10; detected after ep 53); reduced_rom after ep 80 (-30 to the end: never recovers;
+    not detected). One false alarm after ep 30."""
     t0 = 1000.0
     records = [("/fault_events", t0, _fault("none", t0))]
     for i in range(1, 101):
         ret = -40.0 if i <= 20 else -25.0 if 50 < i <= 60 else -30.0 if i > 80 else -10.0
         records.append(("/learning/episode", t0 + i, _episode(i, ret, "warmup" if i <= 20 else "dual")))
+        if i in (30, 53):
+            records.append(("/learning/adaptation", t0 + i + 0.1, _detection(50 * i, t0 + i + 0.1)))
         if i == 50:
             records.append(("/fault_events", t0 + i + 0.5, _fault("actuator_damage", t0 + i + 0.5, {"scale": 0.25})))
         if i == 80:
@@ -71,15 +82,17 @@ def designed_run() -> list[tuple[str, float, str]]:
 @pytest.mark.parametrize("storage", [StoragePlugin.MCAP, StoragePlugin.SQLITE3])
 def test_analysis_of_a_designed_run(tmp_path: Path, storage: StoragePlugin) -> None:
     bag = write_bag(tmp_path / "bag", storage, designed_run())
-    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=10, tolerance=0.1)
+    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=10, tolerance=0.1, reference_levels=LEVELS)
 
     assert summary.phases == [("warmup", 0, 1000), ("dual", 1000, 5000)]
     damage, rom = summary.faults
     assert (damage.event.fault, damage.env_steps) == ("actuator_damage", 2500)  # the last episode before it
     assert damage.pre_mean == pytest.approx(-10.0) and damage.pre_count == 10
     assert damage.post_first_mean == pytest.approx(-25.0)
-    # -10 is above zero torque (-11.8): recovered at -10 - 0.1 x 1.8, so never by falling to zero torque.
-    assert damage.threshold == pytest.approx(-10.18)
+    # The reference -10 is above zero torque (-11.8): recovered at -10 - 0.1 x 1.8, never by falling to zero torque.
+    assert (damage.reference, damage.reference_kind, damage.threshold) == (-10.0, "fresh learner", pytest.approx(-10.18))
+    assert (damage.detection_step, damage.detection_delay, rom.detection_delay) == (2650, 150, None)
+    assert summary.false_alarms == 1
     # Window of 10 post-switch episodes clear of the -25 ones first at episode 70: 3500 - 2500 steps.
     assert damage.steps_to_recover == 1000
     assert (rom.event.fault, rom.env_steps, rom.steps_to_recover) == ("reduced_rom", 4000, None)
@@ -88,10 +101,11 @@ def test_analysis_of_a_designed_run(tmp_path: Path, storage: StoragePlugin) -> N
 
     assert png.read_bytes().startswith(PNG_MAGIC) and png.stat().st_size > 10_000
     text = report.read_text()
-    assert ("| 1 | actuator_damage (scale=0.25) | 2500 | -10.00 ± 0.00 (n=10) | -25.00 (n=10) | -10.00 (n=10) "
-            "| -10.18 | 1000 |") in text
-    assert ("| 2 | reduced_rom | 4000 | -10.00 ± 0.00 (n=10) | -30.00 (n=10) | -30.00 (n=10) | -10.18 "
-            "| not recovered (20 episodes") in text
+    assert ("| 1 | actuator_damage (scale=0.25) | 2500 | 150 | -10.00 ± 0.00 (n=10) | -25.00 (n=10) | -10.00 (n=10) "
+            "| -10.00 (fresh learner) | -10.18 | 1000 |") in text
+    assert ("| 2 | reduced_rom | 4000 | not detected | -10.00 ± 0.00 (n=10) | -30.00 (n=10) | -30.00 (n=10) "
+            "| -10.00 (fresh learner) | -10.18 | not recovered (20 episodes") in text
+    assert "Detections before the first switch (false alarms): 1; all detections: change at 1500, change at 2650." in text
     assert "skipped malformed records: 1" in text
     assert "**-30.00 ± 0.00**" in text
     assert summary.series == "training" and "the bag has no evaluation episodes" in text
@@ -100,7 +114,10 @@ def test_analysis_of_a_designed_run(tmp_path: Path, storage: StoragePlugin) -> N
     assert record == {
         "series": "training", "steps": 5000, "fault": "actuator_damage", "fault_step": 2500,
         "pre_fault_return": -10.0, "post_fault_return": -10.0, "post_fault_first_return": -25.0,
-        "steps_to_recover": 1000, "recovery_threshold": pytest.approx(-10.18), "final_performance": -30.0,
+        "steps_to_recover": 1000, "recovery_threshold": pytest.approx(-10.18), "recovery_reference": -10.0,
+        "detection_step": 2650, "detection_delay": 150, "false_alarms": 1,
+        "detections": [{"kind": "change", "env_step": 1500}, {"kind": "change", "env_step": 2650}],
+        "final_performance": -30.0,
         "final_performance_std": 0.0, "pre_fault_sampled_return": -10.0, "final_sampled_return": -30.0, "window": 10,
         "act_only_episodes": 0, "restarts": 0,
     }
@@ -119,7 +136,8 @@ def test_analysis_prefers_the_evaluation_episodes(tmp_path: Path) -> None:
         if i == 50:
             records.append(("/fault_events", t0 + i + 0.5, _fault("actuator_damage", t0 + i + 0.5)))
     bag = write_bag(tmp_path / "bag", StoragePlugin.MCAP, records)
-    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=5, tolerance=0.1, final_episodes=10)
+    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=5, tolerance=0.1, final_episodes=10,
+                                            reference_levels=LEVELS)
 
     run = analysis.read_bag(bag)
     assert (len(run.training_episodes), len(run.evaluation_episodes)) == (100, 40)
@@ -135,7 +153,8 @@ def test_analysis_prefers_the_evaluation_episodes(tmp_path: Path) -> None:
     # From the training series the fault would be invisible (-40 throughout, "recovered" at once).
     training_only = analysis.RunLog(bag=run.bag, episodes=run.training_episodes, fault_events=run.fault_events,
                                     skipped_records=0)
-    training_summary = analysis.summarize(training_only, window=5, tolerance=0.1, final_episodes=10)
+    training_summary = analysis.summarize(training_only, window=5, tolerance=0.1, final_episodes=10,
+                                          reference_levels={"actuator_damage": -40.0})
     assert training_summary.series == "training" and training_summary.final_mean == pytest.approx(-40.0)
     # (-40 is below zero torque: there the threshold is -40 - 0.1 x 40.)
     assert training_summary.faults[0].steps_to_recover == 2750 - 2500
@@ -143,12 +162,42 @@ def test_analysis_prefers_the_evaluation_episodes(tmp_path: Path) -> None:
     text = report.read_text()
     assert "- episodes: 100, env steps: 5000, evaluation episodes: 40" in text
     assert "computed from the evaluation episodes (argmax of F" in text
-    assert "| 1 | actuator_damage | 2500 | -10.00 ± 0.00 (n=5) | -25.00 (n=5) | -10.00 (n=5) | -10.18 | 1000 |" in text
+    assert ("| 1 | actuator_damage | 2500 | not detected | -10.00 ± 0.00 (n=5) | -25.00 (n=5) | -10.00 (n=5) "
+            "| -10.00 (fresh learner) | -10.18 | 1000 |") in text
     assert "Mean return of the last 10 evaluation episodes: **-10.00 ± 0.00**" in text
     assert png.read_bytes().startswith(PNG_MAGIC)
     # The evaluation series is drawn: the curve differs from the one of the training episodes alone.
     analysis.plot(training_only, training_summary, tmp_path / "training_only.png")
     assert png.read_bytes() != (tmp_path / "training_only.png").read_bytes()
+
+
+def test_evaluation_rounds_are_one_point_each(tmp_path: Path) -> None:
+    """Rounds of 5 fixed-target evaluation episodes after every 10 dual episodes: a round's mean is one point,
+    the window (10 episodes) and the final performance (20 episodes) count rounds (2 and 4)."""
+    t0, records, index = 1000.0, [("/fault_events", 1000.0, _fault("none", 1000.0))], 0
+    for i in range(1, 121):
+        records.append(("/learning/episode", t0 + i, _episode(i, -40.0, "warmup" if i <= 20 else "dual")))
+        if i > 20 and i % 10 == 0:
+            level = -12.0 if 60 < i <= 80 else -8.0  # the damage costs the next two rounds
+            for k in range(5):
+                record = json.loads(_episode(i, level + (k - 2), "dual", evaluation=True))
+                record.update(evaluation_round=i // 10 - 2, evaluation_index=k)
+                records.append(("/learning/episode", t0 + i + 0.1 * (k + 1), json.dumps(record)))
+        if i == 60:
+            records.append(("/fault_events", t0 + i + 0.7, _fault("actuator_damage", t0 + i + 0.7)))
+    bag = write_bag(tmp_path / "bag", StoragePlugin.MCAP, records)
+    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=10, final_episodes=20,
+                                            reference_levels={"actuator_damage": -8.0})
+    rounds = analysis.evaluation_rounds(analysis.read_bag(bag).evaluation_episodes)
+    assert [r.env_steps for r in rounds] == [50 * i for i in range(30, 121, 10)]
+    assert rounds[0].ret == pytest.approx(-8.0) and rounds[0].spread == pytest.approx(2 ** 0.5)
+    assert (summary.unit, summary.window, summary.final_count) == ("rounds", 2, 4)
+    (damage,) = summary.faults
+    assert (damage.pre_mean, damage.post_first_mean, damage.pre_count) == (pytest.approx(-8.0), pytest.approx(-12.0), 2)
+    # Threshold -8 - 0.1 x (-8 + 11.8) = -8.38: the windows of 2 rounds clear it from the round at episode 100 on.
+    assert damage.steps_to_recover == 5000 - 3000
+    assert "return before (last 2 rounds, mean ± std)" in report.read_text()
+    assert png.read_bytes().startswith(PNG_MAGIC)
 
 
 def test_restarts_and_act_only_episodes(tmp_path: Path) -> None:
@@ -202,9 +251,12 @@ def test_a_fault_before_any_episode_has_no_baseline(tmp_path: Path) -> None:
     records += [("/learning/episode", 1000.0 + i, _episode(i, -20.0, "dual")) for i in range(1, 31)]
     run = analysis.read_bag(write_bag(tmp_path / "bag", StoragePlugin.MCAP, records))
     assert (len(run.episodes), run.pretrain_episodes) == (30, 5)
-    (fault,) = analysis.summarize(run).faults
+    (fault,) = analysis.summarize(run, reference_levels={}).faults
     assert (fault.env_steps, fault.pre_mean, fault.steps_to_recover, fault.post_count) == (0, None, None, 30)
-    assert "n/a (no episode before the switch)" in analysis.markdown(run, analysis.summarize(run), "x.png")
+    assert "n/a (no reference level)" in analysis.markdown(run, analysis.summarize(run, reference_levels={}), "x.png")
+    # Recovery under a fault needs no episode before it: only the fault's fresh-learner level.
+    (fault,) = analysis.summarize(run, reference_levels={"actuator_damage": -25.0}).faults
+    assert (fault.pre_mean, fault.threshold, fault.steps_to_recover) == (None, pytest.approx(-27.5), 500)  # -25 - 0.1 x 25
 
 
 def _run_analyze(*args: str) -> subprocess.CompletedProcess:
@@ -277,14 +329,16 @@ def test_recorder_keeps_every_message_of_live_publishers(tmp_path: Path, storage
             latched = QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL)
             faults = node.create_publisher(String, "fault_events", latched)
             phase = node.create_publisher(String, "learning/phase", latched)
+            adaptation = node.create_publisher(String, "learning/adaptation", latched)
             episodes = node.create_publisher(String, "learning/episode", QoSProfile(depth=100))
             returns = node.create_publisher(Float64, "learning/episode_return", QoSProfile(depth=100))
             chatter = node.create_publisher(String, "chatter", QoSProfile(depth=100))
             # Transient local: published before the recorder matched, still recorded.
             faults.publish(String(data=_fault("none", time.time())))
             phase.publish(String(data="dual"))
+            adaptation.publish(String(data=_detection(1000, time.time())))
             wait_until(lambda: all(p.get_subscription_count() >= 1
-                                   for p in (faults, phase, episodes, returns, chatter)),
+                                   for p in (faults, phase, adaptation, episodes, returns, chatter)),
                        30, spin, "the recorder to match the publishers")
             sent = [(i, -50.0 + i) for i in range(1, 41)]
             for i, ret in sent:  # back to back, no sleeps
@@ -304,7 +358,7 @@ def test_recorder_keeps_every_message_of_live_publishers(tmp_path: Path, storage
     counts = {t["topic_metadata"]["name"]: t["message_count"] for t in metadata["topics_with_message_count"]}
     assert set(counts) == {"/" + t.lstrip("/") for t in DEFAULT_TOPICS} | {"/chatter"}
     assert counts["/learning/episode"] == counts["/learning/episode_return"] == counts["/chatter"] == 40
-    assert counts["/fault_events"] == 2 and counts["/learning/phase"] == 1
+    assert counts["/fault_events"] == 2 and counts["/learning/phase"] == 1 and counts["/learning/adaptation"] == 1
     with AnyReader([bag]) as reader:
         connection = next(c for c in reader.connections if c.topic == "/learning/episode_return")
         recorded = [reader.deserialize(raw, c.msgtype).data for c, _, raw in reader.messages([connection])]
@@ -314,7 +368,8 @@ def test_recorder_keeps_every_message_of_live_publishers(tmp_path: Path, storage
     assert analysis.main([str(bag), "--out", str(out)]) == 0
     report = (out / analysis.REPORT_MD).read_text()
     assert "- episodes: 40, env steps: 2000" in report
-    assert "| 1 | actuator_damage | 2000 |" in report  # the switch came after the last episode
+    assert "| 1 | actuator_damage | 2000 | not detected |" in report  # the switch came after the last episode
+    assert "all detections: change at 1000." in report  # the latched record published before the recorder matched
     assert (out / analysis.CURVE_PNG).read_bytes().startswith(PNG_MAGIC)
 
 

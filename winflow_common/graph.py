@@ -1,7 +1,7 @@
 """The ROS graph's shape in one place: the node line-up, topic names and QoS, and the JSON records.
 
 Every node, the main job, the launch file, the recorder, the analysis and the tests take names from
-here. The two JSON records (`learning/episode`, `fault_events`) are dataclasses with one JSON round
+here. The JSON records (`learning/episode`, `fault_events`, `learning/adaptation`) are dataclasses with one JSON round
 trip, so what the policy and the fault injector write is what the analysis and the main job read.
 Importing this module needs no ROS; qos() and call_service() import rclpy when called.
 """
@@ -58,9 +58,11 @@ FAULT_EVENTS = Topic("fault_events", "std_msgs/msg/String", latched=True)
 EPISODES = Topic("learning/episode", "std_msgs/msg/String")
 EPISODE_RETURNS = Topic("learning/episode_return", "std_msgs/msg/Float64")
 PHASE = Topic("learning/phase", "std_msgs/msg/String", latched=True, depth=1)
+# The policy's fault detections (AdaptationRecord); latched, so a late recorder still gets the last ones.
+ADAPTATION = Topic("learning/adaptation", "std_msgs/msg/String", latched=True, depth=100)
 DIAGNOSTICS = Topic("diagnostics", "diagnostic_msgs/msg/DiagnosticArray")
 TOPICS: tuple[Topic, ...] = (JOINT_STATES, TARGET, FINGERTIP, CLOCK, JOINT_COMMANDS, FAULT_EVENTS, EPISODES,
-                             EPISODE_RETURNS, PHASE, DIAGNOSTICS)
+                             EPISODE_RETURNS, PHASE, ADAPTATION, DIAGNOSTICS)
 
 
 def qos(topic: Topic) -> Any:
@@ -94,6 +96,11 @@ def _finite(value: object) -> float | None:
     return float(value)
 
 
+def _finite_or_nan(value: object) -> float:
+    number = _finite(value)
+    return math.nan if number is None else number
+
+
 def _int(value: object, default: int | None = None) -> int | None:
     return value if isinstance(value, int) and not isinstance(value, bool) else default
 
@@ -113,12 +120,15 @@ class EpisodeRecord:
     sim_time: float | None = None
     wall_time: float = field(default_factory=time.time)
     pretrain_env_steps: int | None = None  # cflownets: only while or right after pretraining
+    evaluation_round: int | None = None  # an evaluation episode's round (1, 2, ...) and index in it: the
+    evaluation_index: int | None = None  # round's episode i runs on the fixed target of reset seed eval_seed + i
 
     def to_json(self) -> str:
         values = asdict(self)
         values["return"] = values.pop("episode_return")
-        if values["pretrain_env_steps"] is None:
-            del values["pretrain_env_steps"]
+        for optional in ("pretrain_env_steps", "evaluation_round", "evaluation_index"):
+            if values[optional] is None:
+                del values[optional]
         return json.dumps(values)
 
     @classmethod
@@ -139,6 +149,8 @@ class EpisodeRecord:
             sim_time=_finite(values.get("sim_time")),
             wall_time=wall_time if wall_time is not None else math.nan,
             pretrain_env_steps=_int(values.get("pretrain_env_steps")),
+            evaluation_round=_int(values.get("evaluation_round")),
+            evaluation_index=_int(values.get("evaluation_index")),
         )
 
 
@@ -171,6 +183,45 @@ class FaultEventRecord:
             wall_time=wall_time if wall_time is not None else math.nan,
             source=str(values.get("source", "parameter")),
             sim_parameters=values.get("sim_parameters") if isinstance(values.get("sim_parameters"), Mapping) else {},
+        )
+
+
+@dataclass(frozen=True)
+class AdaptationRecord:
+    """One change of the arm the policy's fault monitor detected, on learning/adaptation.
+
+    kind "change": G's error on fresh episodes rose (a fault); "revert": the error of G's copy from
+    before the last change fell back (a repair). env_step is the agent's env steps at the detection,
+    change_step Page's estimate of where the change began; reacting_until the env step the reaction
+    ends at (env_step when the reaction is off).
+    """
+
+    kind: str
+    env_step: int
+    change_step: int
+    signal: float  # G's error on the episode that passed the threshold
+    baseline: float  # the detector's baseline level of its signal before the change
+    statistic: float  # the CUSUM statistic, in spreads
+    reacting_until: int
+    sim_time: float | None = None
+    wall_time: float = field(default_factory=time.time)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> AdaptationRecord:
+        """RecordError if kind or env_step is missing; other fields are optional."""
+        values = _object(text)
+        steps = _int(values.get("env_step"))
+        if not isinstance(values.get("kind"), str) or steps is None:
+            raise RecordError("an adaptation record needs a kind and an integer env_step")
+        return cls(
+            kind=values["kind"], env_step=steps, change_step=_int(values.get("change_step"), steps),
+            signal=_finite_or_nan(values.get("signal")), baseline=_finite_or_nan(values.get("baseline")),
+            statistic=_finite_or_nan(values.get("statistic")),
+            reacting_until=_int(values.get("reacting_until"), steps), sim_time=_finite(values.get("sim_time")),
+            wall_time=_finite_or_nan(values.get("wall_time")),
         )
 
 

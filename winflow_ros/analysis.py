@@ -14,14 +14,20 @@ from where the bag's last episode before the restart ended, and the report lists
 Act-only episodes (`"training": false`: argmax of F, nothing stored, counters frozen) are no
 training and no evaluation: they are counted, reported and drawn apart.
 
-Recovery after a fault switch (docs/policy.md): with W = `window` episodes and pre-fault
-average P = mean return of the last W episodes that ended before the switch (after the previous
-switch), the arm has recovered at the first post-switch episode i at which the mean return of
-post-switch episodes i-W+1..i is >= the threshold P - tolerance * (P - Z) when P is above the
-zero-torque level Z (task.ZERO_TORQUE_RETURN), so that falling back to "send no torque" is never
-recovery, else P - tolerance * |P|. Steps to recover = env steps at the end of episode i minus env
-steps at the switch; 'not recovered' if that never happens before the next switch or the end of
-the bag. An episode counts as post-switch if it ended after the switch.
+Recovery after a fault switch (docs/policy.md): with W = `window` episodes, the arm has recovered at
+the first post-switch episode from which on every mean of W consecutive post-switch returns stays at
+or above the threshold R - tolerance * (R - Z) (R - tolerance * |R| when R is at or below the
+zero-torque level Z, task.ZERO_TORQUE_RETURN): benchmark.metrics.steps_to_recover, the benchmark's
+definition. R, the reference level, is what a fresh learner reaches on that broken arm
+(benchmark.reference) after a switch into a fault, and the level before the first fault after a
+repair; a damaged arm can never reach its intact level again, so that level says nothing about a
+fault. Steps to recover = env steps at the end of that episode minus env steps at the switch; 'not
+recovered' if that never happens before the next switch or the end of the bag. An episode counts as
+post-switch if it ended after the switch.
+
+Detections: the policy's fault monitor publishes each change it detects on `learning/adaptation`;
+the report gives each switch's detection delay (env steps from the switch to the first detection
+after it) and counts detections before the first switch as false alarms.
 
 Series: the policy node runs an evaluation episode (argmax of F, not stored or trained on,
 `"evaluation": true`) every `eval_every_episodes` dual-phase episodes; training episodes sample
@@ -42,11 +48,14 @@ from pathlib import Path
 import numpy as np
 
 from winflow_common.atomic_file import atomic_write_bytes
-from winflow_common.graph import EPISODES, FAULT_EVENTS, EpisodeRecord, FaultEventRecord, RecordError
+from winflow_common.graph import ADAPTATION, EPISODES, FAULT_EVENTS, AdaptationRecord, EpisodeRecord, FaultEventRecord, RecordError
 from winflow_ros import task
+from winflow_ros.benchmark import metrics
+from winflow_ros.benchmark.reference import FRESH_LEARNER_LEVELS
 
 EPISODE_TOPIC = EPISODES.name
 FAULT_TOPIC = FAULT_EVENTS.name
+ADAPTATION_TOPIC = ADAPTATION.name
 STRING_TYPE = "std_msgs/msg/String"
 PHASE_COLOURS = {"pretrain": "#d9d9d9", "warmup": "#fde0c5", "dual": "#d4e8d4"}
 CURVE_PNG = "learning_curve.png"
@@ -73,6 +82,8 @@ class Episode:
     evaluation: bool = False  # deterministic (argmax of F), not trained on
     training: bool = True  # False: an act-only episode (the policy's `training` parameter off)
     agent_env_steps: int | None = None  # the record's own counter (env_steps is the bag's monotone axis)
+    evaluation_round: int | None = None  # an evaluation episode's round (fixed targets); None in older bags
+    spread: float = 0.0  # an evaluation round's std over its episodes (its ret is their mean)
 
 
 @dataclass(frozen=True)
@@ -96,6 +107,16 @@ class FaultEvent:
 
 
 @dataclass(frozen=True)
+class Detection:
+    """One `learning/adaptation` record: a change of the arm the policy detected."""
+
+    kind: str  # "change" or "revert"
+    env_steps: int  # the agent's env steps at the detection, on the bag's env-step axis
+    change_step: int
+    time: float
+
+
+@dataclass(frozen=True)
 class RunLog:
     """What a bag says about one training run."""
 
@@ -105,6 +126,7 @@ class RunLog:
     skipped_records: int
     pretrain_episodes: int = 0
     restarts: list[Restart] = field(default_factory=list)
+    detections: list[Detection] = field(default_factory=list)
 
     @property
     def training_episodes(self) -> list[Episode]:
@@ -133,8 +155,12 @@ class FaultReport:
     segment_last_mean: float | None
     segment_last_count: int
     post_count: int
-    threshold: float | None  # the return the post-switch moving average must reach to count as recovered
+    reference: float | None  # the level recovery is measured against (fresh learner on this fault, or pre-fault)
+    reference_kind: str | None  # "fresh learner" (a fault), "pre-fault" (a repair) or None (no level known)
+    threshold: float | None  # the return the post-switch moving average must reach and keep to count as recovered
     steps_to_recover: int | None
+    detection_step: int | None = None  # the policy's first detection after the switch (env steps), if any
+    detection_delay: int | None = None
 
 
 @dataclass(frozen=True)
@@ -149,6 +175,9 @@ class Summary:
     window: int
     tolerance: float
     series: str  # "evaluation" or "training": the episodes the figures are computed from
+    false_alarms: int = 0  # detections before the first fault switch
+    unit: str = "episodes"  # what window and final_count count: "episodes", or "rounds" (evaluation rounds' means)
+    training_window: int = 10  # episodes of the training returns' moving average (the window asked for)
 
 
 def _match(topic: str, name: str) -> bool:
@@ -167,6 +196,7 @@ def read_bag(bag: Path) -> RunLog:
         raise BagError(f"{bag}: no such bag")
     episodes: list[Episode] = []
     events: list[FaultEvent] = []
+    detections: list[Detection] = []
     skipped = 0
     try:
         with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
@@ -177,18 +207,22 @@ def read_bag(bag: Path) -> RunLog:
             if len({c.topic for c in episode_conns}) > 1:
                 raise BagError(f"{bag}: several {EPISODE_TOPIC} topics {sorted({c.topic for c in episode_conns})}")
             fault_conns = [c for c in reader.connections if _match(c.topic, FAULT_TOPIC)]
-            for conn in episode_conns + fault_conns:
+            adaptation_conns = [c for c in reader.connections if _match(c.topic, ADAPTATION_TOPIC)]
+            for conn in episode_conns + fault_conns + adaptation_conns:
                 if conn.msgtype != STRING_TYPE:
                     raise BagError(f"{bag}: {conn.topic} has type {conn.msgtype}, expected {STRING_TYPE}")
-            for conn, timestamp, raw in reader.messages(connections=episode_conns + fault_conns):
+            for conn, timestamp, raw in reader.messages(connections=episode_conns + fault_conns + adaptation_conns):
                 text = reader.deserialize(raw, conn.msgtype).data
                 receive_time = timestamp * 1e-9
-                parse = _episode if conn in episode_conns else _fault_event
+                parse = (_episode if conn in episode_conns else _fault_event if conn in fault_conns
+                         else _detection)
                 record = parse(text, receive_time)
                 if record is None:
                     skipped += 1
                 elif isinstance(record, Episode):
                     episodes.append(record)
+                elif isinstance(record, Detection):
+                    detections.append(record)
                 else:
                     events.append(record)
     except BagError:
@@ -204,8 +238,19 @@ def read_bag(bag: Path) -> RunLog:
                        f"({len(episodes)} pretrain or act-only, {skipped} malformed)")
     events.sort(key=lambda e: e.time)
     monotone, restarts = monotone_steps(trained)
+    # A latched topic is sent again to a recorder that restarts: one detection per (kind, env step).
+    unique = {(d.kind, d.env_steps): d for d in sorted(detections, key=lambda d: d.time)}
+    placed = [dataclasses.replace(d, env_steps=_bag_steps(d.env_steps, d.time, monotone)) for d in unique.values()]
     return RunLog(bag=bag, episodes=monotone, fault_events=events, skipped_records=skipped,
-                  pretrain_episodes=len(episodes) - len(trained), restarts=restarts)
+                  pretrain_episodes=len(episodes) - len(trained), restarts=restarts,
+                  detections=sorted(placed, key=lambda d: d.env_steps))
+
+
+def _bag_steps(agent_steps: int, time: float, episodes: list[Episode]) -> int:
+    """A detection's agent env-step count on the bag's monotone axis: that of the last episode with that
+    count at or before its time (restarts shift the axis), else the count itself."""
+    matches = [e.env_steps for e in episodes if e.agent_env_steps == agent_steps and e.time <= time + 1.0]
+    return matches[-1] if matches else agent_steps
 
 
 def monotone_steps(episodes: list[Episode]) -> tuple[list[Episode], list[Restart]]:
@@ -247,7 +292,8 @@ def _episode(text: str, receive_time: float) -> Episode | None:
     return Episode(index=record.episode, env_steps=record.env_steps, ret=record.episode_return, phase=record.phase,
                    time=record.wall_time if math.isfinite(record.wall_time) else receive_time,
                    losses={k: v for k, v in record.losses.items() if v is not None},
-                   buffer_size=record.buffer_size, evaluation=record.evaluation, training=record.training)
+                   buffer_size=record.buffer_size, evaluation=record.evaluation, training=record.training,
+                   evaluation_round=record.evaluation_round)
 
 
 def _fault_event(text: str, receive_time: float) -> FaultEvent | None:
@@ -258,6 +304,15 @@ def _fault_event(text: str, receive_time: float) -> FaultEvent | None:
     return FaultEvent(fault=record.fault, settings=record.settings,
                       time=record.wall_time if math.isfinite(record.wall_time) else receive_time,
                       sim_time=record.sim_time)
+
+
+def _detection(text: str, receive_time: float) -> Detection | None:
+    try:
+        record = AdaptationRecord.from_json(text)
+    except RecordError:
+        return None
+    return Detection(kind=record.kind, env_steps=record.env_step, change_step=record.change_step,
+                     time=record.wall_time if math.isfinite(record.wall_time) else receive_time)
 
 
 def fault_switches(events: list[FaultEvent]) -> list[FaultEvent]:
@@ -277,15 +332,6 @@ def env_steps_at(time: float, episodes: list[Episode]) -> int:
     return max((e.env_steps for e in episodes if e.time <= time), default=0)
 
 
-def recovery_threshold(pre_mean: float, tolerance: float, zero_torque: float = task.ZERO_TORQUE_RETURN) -> float:
-    """The return a post-fault moving average must reach: within `tolerance` of the pre-fault margin over
-    zero torque when the policy was better than zero torque (so falling back to zero torque never
-    counts), else within tolerance x |P| of the pre-fault level P."""
-    if pre_mean > zero_torque:
-        return pre_mean - tolerance * (pre_mean - zero_torque)
-    return pre_mean - tolerance * abs(pre_mean)
-
-
 def phase_spans(episodes: list[Episode]) -> list[tuple[str, int, int]]:
     """(phase, first env step, last env step) for each run of consecutive episodes in one phase."""
     spans: list[tuple[str, int, int]] = []
@@ -297,25 +343,48 @@ def phase_spans(episodes: list[Episode]) -> list[tuple[str, int, int]]:
     return spans
 
 
+def evaluation_rounds(evaluation: list[Episode]) -> list[Episode]:
+    """One point per evaluation round (the policy node's fixed-target rounds): the mean return of its
+    episodes at the round's env step, its std as the spread; [] when the episodes carry no round."""
+    rounds: dict[tuple[int, int], list[Episode]] = {}
+    for episode in evaluation:
+        if episode.evaluation_round is not None:
+            rounds.setdefault((episode.env_steps, episode.evaluation_round), []).append(episode)
+    return [dataclasses.replace(members[-1], ret=float(np.mean([e.ret for e in members])),
+                                spread=float(np.std([e.ret for e in members])))
+            for members in sorted(rounds.values(), key=lambda members: members[-1].time)]
+
+
 def _moving_average(values: np.ndarray, window: int) -> np.ndarray:
     return np.convolve(values, np.ones(window) / window, mode="valid")
 
 
-def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episodes: int = 20) -> Summary:
-    """Phases, per-fault before/after/recovery figures and final performance of a run.
+def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episodes: int = 20,
+              reference_levels: dict[str, float] | None = None) -> Summary:
+    """Phases, per-fault before/after/recovery/detection figures and final performance of a run.
 
     The figures come from the evaluation episodes when the run has any, else from the training ones.
+    Recovery after a switch into a fault is measured against the fault's fresh-learner level
+    (reference_levels, default benchmark.reference.FRESH_LEARNER_LEVELS), after a repair (a switch
+    to none) against the pre-fault level of the first switch; a fault without a known level has none.
     """
+    levels = FRESH_LEARNER_LEVELS if reference_levels is None else reference_levels
     if window < 1 or final_episodes < 1 or not tolerance >= 0:
         raise ValueError(f"window ({window}) and final_episodes ({final_episodes}) must be >= 1, "
                          f"tolerance ({tolerance}) >= 0")
     training = run.training_episodes
     series = "evaluation" if run.evaluation_episodes else "training"
     episodes = run.evaluation_episodes or training
+    rounds, unit, training_window = evaluation_rounds(run.evaluation_episodes), "episodes", window
+    if rounds:  # fixed-target rounds: each round's mean is one point, window and final count rounds
+        size = max(1, round(len(run.evaluation_episodes) / len(rounds)))
+        episodes, unit = rounds, "rounds"
+        window, final_episodes = max(1, math.ceil(window / size)), max(1, math.ceil(final_episodes / size))
     times = np.array([e.time for e in episodes])
     returns = np.array([e.ret for e in episodes])
     switches = fault_switches(run.fault_events)
     reports = []
+    intact_level: float | None = None  # the level before the first switch: a repair's reference
     for k, event in enumerate(switches):
         segment_start = switches[k - 1].time if k else -math.inf
         segment_end = switches[k + 1].time if k + 1 < len(switches) else math.inf
@@ -324,12 +393,21 @@ def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episo
         post, post_steps = returns[post_mask], np.array([e.env_steps for e in episodes])[post_mask]
         switch_steps = env_steps_at(event.time, training)
         pre_mean = float(pre.mean()) if len(pre) else None
-        threshold = None if pre_mean is None else recovery_threshold(pre_mean, tolerance)
+        if k == 0:
+            intact_level = pre_mean
+        if event.fault == "none":
+            reference, reference_kind = intact_level, "pre-fault"
+        else:
+            reference, reference_kind = levels.get(event.fault), "fresh learner"
+        if reference is None:
+            reference_kind = None
+        threshold = None if reference is None else metrics.recovery_threshold(reference, task.ZERO_TORQUE_RETURN, tolerance)
         steps_to_recover = None
-        if threshold is not None and len(post) >= window:
-            recovered = np.nonzero(_moving_average(post, window) >= threshold)[0]
-            if len(recovered):
-                steps_to_recover = int(post_steps[recovered[0] + window - 1]) - switch_steps
+        if threshold is not None:
+            recovered_at = metrics.steps_to_recover(post_steps, post, threshold, window)
+            steps_to_recover = None if recovered_at is None else recovered_at - switch_steps
+        next_steps = env_steps_at(segment_end, training) if k + 1 < len(switches) else math.inf
+        detection = next((d for d in run.detections if switch_steps < d.env_steps <= next_steps), None)
         reports.append(FaultReport(
             event=event, env_steps=switch_steps, pre_mean=pre_mean,
             pre_std=float(pre.std()) if len(pre) else None, pre_count=len(pre),
@@ -337,14 +415,19 @@ def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episo
             post_first_count=len(post[:window]),
             segment_last_mean=float(post[-window:].mean()) if len(post) else None,
             segment_last_count=len(post[-window:]),
-            post_count=len(post), threshold=threshold, steps_to_recover=steps_to_recover))
+            post_count=len(post), reference=reference, reference_kind=reference_kind, threshold=threshold,
+            steps_to_recover=steps_to_recover,
+            detection_step=None if detection is None else detection.env_steps,
+            detection_delay=None if detection is None else detection.env_steps - switch_steps))
     if series == "training":  # warm-up and pretrain act uniformly: no final figure of the learned policy
         trained = returns[[e.phase == "dual" for e in episodes]]
         returns = trained if len(trained) else returns
     final = returns[-final_episodes:]
+    first_switch = reports[0].env_steps if reports else math.inf
     return Summary(phases=phase_spans(training), faults=reports, final_mean=float(final.mean()),
                    final_std=float(final.std()), final_count=len(final), window=window, tolerance=tolerance,
-                   series=series)
+                   series=series, false_alarms=sum(1 for d in run.detections if d.env_steps <= first_switch),
+                   unit=unit, training_window=training_window)
 
 
 def _fault_label(event: FaultEvent) -> str:
@@ -359,7 +442,7 @@ def plot(run: RunLog, summary: Summary, path: Path) -> None:
 
     steps = np.array([e.env_steps for e in run.training_episodes])
     returns = np.array([e.ret for e in run.training_episodes])
-    figure = Figure(figsize=(10, 5), dpi=110)
+    figure = Figure(figsize=(10, 6), dpi=110)
     axes = figure.add_subplot()
     shaded = set()
     for phase, start, end in summary.phases:
@@ -367,11 +450,16 @@ def plot(run: RunLog, summary: Summary, path: Path) -> None:
                      label=None if phase in shaded else f"phase: {phase}")
         shaded.add(phase)
     axes.plot(steps, returns, ".", color="#7f7f7f", ms=3, alpha=0.6, label="training episode return (sampled)")
-    if len(returns) >= summary.window:
-        axes.plot(steps[summary.window - 1:], _moving_average(returns, summary.window), color="#1f4e9c", lw=1.8,
-                  label=f"training moving average ({summary.window} episodes)")
-    evaluation = run.evaluation_episodes
-    if evaluation:
+    window = summary.training_window
+    if len(returns) >= window:
+        axes.plot(steps[window - 1:], _moving_average(returns, window), color="#1f4e9c", lw=1.8,
+                  label=f"training moving average ({window} episodes)")
+    evaluation, rounds = run.evaluation_episodes, evaluation_rounds(run.evaluation_episodes)
+    if rounds:
+        axes.errorbar([e.env_steps for e in rounds], [e.ret for e in rounds], yerr=[e.spread for e in rounds],
+                      fmt="D-", color="#8e44ad", ms=4, lw=1.2, capsize=2,
+                      label="evaluation round (argmax of F on fixed targets): mean ± std")
+    elif evaluation:
         axes.plot([e.env_steps for e in evaluation], [e.ret for e in evaluation], "D-", color="#8e44ad", ms=4,
                   lw=1.2, label="evaluation episode return (argmax of F)")
     act_only = run.act_only_episodes
@@ -382,17 +470,37 @@ def plot(run: RunLog, summary: Summary, path: Path) -> None:
         axes.axvline(restart.env_steps, color="#555555", lw=1.0, ls=":",
                      label="policy restart (counters went back)" if k == 0 else None)
     axes.axhline(task.ZERO_TORQUE_RETURN, color="#333333", lw=0.8, ls="-.", label="zero torque level")
+    segment_ends = [report.env_steps for report in summary.faults[1:]] + [max(steps.max(initial=0), 1)]
+    for k, (report, end) in enumerate(zip(summary.faults, segment_ends)):
+        if report.threshold is not None:
+            axes.hlines(report.threshold, report.env_steps, end, color="#e67e22", lw=1.0, ls="--",
+                        label="recovery threshold (reference level - 10 % of its margin over zero torque)"
+                        if k == 0 else None)
+    for k, detection in enumerate(run.detections):
+        axes.axvline(detection.env_steps, color="#e67e22", lw=1.5, ls=":",
+                     label="fault monitor: change detected" if k == 0 else None)
+        axes.annotate(f"detected: {detection.kind}", (detection.env_steps, 0.0), xycoords=("data", "axes fraction"),
+                      xytext=(3, 4), textcoords="offset points", rotation=90, va="bottom", ha="left", fontsize=8,
+                      color="#e67e22")
     for report in summary.faults:
         axes.axvline(report.env_steps, color="#c0392b", lw=1.5, ls="--")
         axes.annotate(f"fault: {report.event.fault}", (report.env_steps, 1.0),
                       xycoords=("data", "axes fraction"), xytext=(-3, -4), textcoords="offset points",
                       rotation=90, va="top", ha="right",
                       fontsize=8, color="#c0392b")
+    # The y-range fits the learned policy (dual phase and evaluations); warm-up episodes below it are clipped.
+    learned = [e.ret for e in run.training_episodes if e.phase == "dual"] + [e.ret for e in (rounds or evaluation)]
+    if learned:
+        low = min(float(np.percentile(learned, 2)), task.ZERO_TORQUE_RETURN) - 1.0
+        high = max(learned) + 1.0
+        if returns.size and returns.min() < low:
+            axes.set_title("warm-up returns below the axis are clipped", loc="right", fontsize=8, color="#7f7f7f")
+        axes.set_ylim(low, high)
     axes.set_xlabel("env steps")
     axes.set_ylabel("episode return (dense Reacher-v5)")
     axes.set_title(f"Learning curve: {run.bag.resolve().parent.name}/{run.bag.name}")
     axes.grid(alpha=0.3)
-    axes.legend(loc="lower right", fontsize=8)
+    axes.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, fontsize=8)  # below: the curve stays clear
     figure.tight_layout()
     figure.savefig(path)
 
@@ -405,6 +513,7 @@ def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
     """The report: run size, phases, one row per fault switch, final performance, definitions."""
     last = run.training_episodes[-1]
     evaluation_count = len(run.evaluation_episodes)
+    unit = "ep." if summary.unit == "episodes" else "rounds"
     series = (f"the {summary.series} episodes" + (" (argmax of F, not trained on)" if summary.series == "evaluation"
                                                    else " (the stochastic policy, as it acted; the bag has no "
                                                         "evaluation episodes)"))
@@ -439,10 +548,10 @@ def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
     ]
     if summary.faults:
         lines += [
-            f"| # | fault | env step | return before (last {summary.window} ep., mean ± std) "
-            f"| return after (first {summary.window} ep.) | return at segment end (last {summary.window} ep.) "
-            "| recovery threshold | steps to recover |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+            f"| # | fault | env step | detected after (env steps) | return before (last {summary.window} {unit}, mean ± std) "
+            f"| return after (first {summary.window} {unit}) | return at segment end (last {summary.window} {unit}) "
+            "| reference level | recovery threshold | steps to recover |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         for k, r in enumerate(summary.faults, 1):
             before = "n/a" if r.pre_mean is None else f"{r.pre_mean:.2f} ± {r.pre_std:.2f} (n={r.pre_count})"
@@ -450,19 +559,23 @@ def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
             end = "n/a" if r.segment_last_mean is None else f"{r.segment_last_mean:.2f} (n={r.segment_last_count})"
             if r.steps_to_recover is not None:
                 recover = str(r.steps_to_recover)
-            elif r.pre_mean is None:
-                recover = "n/a (no episode before the switch)"
+            elif r.reference is None:
+                recover = "n/a (no episode before the fault)" if r.event.fault == "none" else "n/a (no reference level)"
             else:
                 recover = f"not recovered ({r.post_count} episodes after the switch)"
-            lines.append(f"| {k} | {_fault_label(r.event)} | {r.env_steps} | {before} | {after} | {end} | "
-                         f"{_number(r.threshold)} | {recover} |")
+            detected = "not detected" if r.detection_delay is None else str(r.detection_delay)
+            reference = "n/a" if r.reference is None else f"{r.reference:.2f} ({r.reference_kind})"
+            lines.append(f"| {k} | {_fault_label(r.event)} | {r.env_steps} | {detected} | {before} | {after} | {end} | "
+                         f"{reference} | {_number(r.threshold)} | {recover} |")
+        lines += ["", f"Detections before the first switch (false alarms): {summary.false_alarms}; all detections: "
+                  + (", ".join(f"{d.kind} at {d.env_steps}" for d in run.detections) or "none") + "."]
     else:
         lines.append("No fault switch in this bag.")
     lines += [
         "",
         "## Final performance",
         "",
-        f"Mean return of the last {summary.final_count} {summary.series} episodes: "
+        f"Mean return of the last {summary.final_count} {summary.series} {summary.unit}: "
         f"**{summary.final_mean:.2f} ± {summary.final_std:.2f}** (std), phase `{last.phase}`"
         + (", last losses: " + ", ".join(f"{k}={v:.4g}" for k, v in sorted(last.losses.items()))
            if last.losses else "") + ".",
@@ -471,13 +584,18 @@ def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
         "",
         "## Definitions",
         "",
-        f"Recovery ({summary.series} episodes): with W = {summary.window} episodes and P = mean return of the last W episodes that ended "
-        "before the switch (since the previous switch), the arm has recovered at the first post-switch episode "
-        "at which the mean return of the last W post-switch episodes reaches the recovery threshold: "
-        f"P - {summary.tolerance:g} × (P - Z) when P is above the zero-torque level Z = {task.ZERO_TORQUE_RETURN} "
-        f"(falling back to zero torque is never recovery), else P - {summary.tolerance:g} × |P|. "
+        f"Recovery ({summary.series} {summary.unit}): with W = {summary.window} {summary.unit}, the arm has recovered at the "
+        "first post-switch episode from which on the mean return of every W consecutive post-switch episodes "
+        "stays at or above the recovery threshold (a window that touches it and falls back is no recovery): "
+        f"R - {summary.tolerance:g} × (R - Z) for a reference level R above the zero-torque level "
+        f"Z = {task.ZERO_TORQUE_RETURN}, else R - {summary.tolerance:g} × |R|. After a switch into a fault, R is "
+        "the level a fresh learner (SB3 SAC) reaches on that broken arm (docs/benchmarks.md, "
+        "\"Reference levels on the broken arm\"); a damaged arm cannot reach its intact level again. After a "
+        "repair (a switch to none), R is the level before the first fault (mean of its last W episodes). "
         "Steps to recover = env steps at the end of that episode minus env steps at the switch (so at least "
         "W episodes); 'not recovered' if it does not happen before the next switch or the end of the bag. "
+        "Detected after = env steps of the policy's first `learning/adaptation` detection after the switch "
+        "minus those of the switch. "
         "The env step of a switch is that of the last training episode that ended before it.",
         "",
     ]
@@ -508,6 +626,11 @@ def summary_record(run: RunLog, summary: Summary) -> dict:
         "post_fault_first_return": first.post_first_mean if first else None,
         "steps_to_recover": first.steps_to_recover if first else None,
         "recovery_threshold": first.threshold if first else None,
+        "recovery_reference": first.reference if first else None,
+        "detection_step": first.detection_step if first else None,
+        "detection_delay": first.detection_delay if first else None,
+        "false_alarms": summary.false_alarms,
+        "detections": [{"kind": d.kind, "env_step": d.env_steps} for d in run.detections],
         "final_performance": summary.final_mean,
         "final_performance_std": summary.final_std,
         "pre_fault_sampled_return": _mean_or_none(before) if first else None,
@@ -519,10 +642,11 @@ def summary_record(run: RunLog, summary: Summary) -> dict:
 
 
 def analyze(bag: Path, out_dir: Path, window: int = 10, tolerance: float = 0.1,
-            final_episodes: int = 20) -> tuple[Path, Path, Summary]:
+            final_episodes: int = 20, reference_levels: dict[str, float] | None = None) -> tuple[Path, Path, Summary]:
     """Read the bag, write the PNG, the markdown report and summary.json into out_dir; returns the first two and the summary."""
     run = read_bag(Path(bag))
-    summary = summarize(run, window=window, tolerance=tolerance, final_episodes=final_episodes)
+    summary = summarize(run, window=window, tolerance=tolerance, final_episodes=final_episodes,
+                        reference_levels=reference_levels)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     png, report = out_dir / CURVE_PNG, out_dir / REPORT_MD
@@ -549,7 +673,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"wrote {png} and {report}")
     print(f"final performance: {summary.final_mean:.2f} ± {summary.final_std:.2f} "
-          f"(last {summary.final_count} {summary.series} episodes); fault switches: {len(summary.faults)}")
+          f"(last {summary.final_count} {summary.series} {summary.unit}); fault switches: {len(summary.faults)}")
     return 0
 
 

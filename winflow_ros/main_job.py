@@ -397,11 +397,20 @@ def run(args: argparse.Namespace) -> int:
                      f"Node processes and their parameters: `run.json`; logs: `logs/`.\n")
     print(f"[main_job] report {report}, learning curve {png}")
     for fault in summary.faults:
-        recovered = ("not recovered" if fault.steps_to_recover is None
-                     else f"recovered in {fault.steps_to_recover} steps")
-        print(f"[main_job] fault {fault.event.fault} at {fault.env_steps} steps: {recovered}")
+        detected = ("not detected" if fault.detection_delay is None
+                    else f"detected after {fault.detection_delay} steps")
+        if fault.reference is None:
+            recovered = "no reference level to recover to"
+        elif fault.steps_to_recover is None:
+            recovered = f"not recovered to {fault.threshold:.2f} ({fault.reference_kind} level {fault.reference:.2f})"
+        else:
+            recovered = (f"recovered to {fault.threshold:.2f} ({fault.reference_kind} level {fault.reference:.2f}) "
+                         f"in {fault.steps_to_recover} steps")
+        print(f"[main_job] fault {fault.event.fault} at {fault.env_steps} steps: {detected}, {recovered}")
+    if summary.false_alarms:
+        print(f"[main_job] fault monitor: {summary.false_alarms} detection(s) before the first fault (false alarms)")
     print(f"[main_job] final performance {summary.final_mean:.2f} ± {summary.final_std:.2f} "
-          f"(last {summary.final_count} {summary.series} episodes)")
+          f"(last {summary.final_count} {summary.series} {summary.unit})")
     return status
 
 

@@ -23,7 +23,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from winflow_common.graph import FINGERTIP, JOINT_STATES, TARGET, EpisodeRecord
+from winflow_common.graph import FINGERTIP, JOINT_STATES, TARGET, AdaptationRecord, EpisodeRecord
 from winflow_ros import task
 from winflow_ros.flownets import RUNTIME_FIELDS, CheckpointError, FlowActor, WINFlowNetsAgent, WINFlowNetsConfig
 
@@ -44,7 +44,7 @@ class ControlPorts(Protocol):
 
     def send_command(self, action: np.ndarray) -> None: ...
 
-    def request_reset(self) -> bool:
+    def request_reset(self, seed: int | None = None) -> bool:
         """Ask the sim for a reset without waiting (the answer comes to on_reset_done); False if it is not there."""
 
     def abandon_reset(self) -> None:
@@ -53,6 +53,8 @@ class ControlPorts(Protocol):
     def publish_episode(self, record: EpisodeRecord, training_return: float | None) -> None: ...
 
     def publish_phase(self, phase: str) -> None: ...
+
+    def publish_adaptation(self, record: AdaptationRecord) -> None: ...
 
     def log(self, level: str, message: str) -> None:
         """level: info, warning or error."""
@@ -64,7 +66,9 @@ class OnlineSettings:
 
     realtime: bool
     sim_timeout: float  # wall s without a state before the sim counts as gone
-    eval_every_episodes: int = 10
+    eval_every_episodes: int = 20  # dual training episodes between two evaluation rounds (0: none)
+    eval_episodes: int = 5  # episodes of a round, on the fixed targets of reset seeds eval_seed + i
+    eval_seed: int = task.EVAL_SEED
     log_every_episodes: int = 10
     checkpoint_every_episodes: int = 0
     checkpoint_path: Path = Path("winflow_policy.ckpt")
@@ -100,6 +104,8 @@ class Episode:
     agent_generation: int  # which agent collected it: a checkpoint load starts a new generation
     evaluation: bool = False  # deterministic actions, never stored or trained on
     training: bool = True  # `training` at the episode's start; False: act-only (argmax, never stored)
+    evaluation_round: int | None = None  # an evaluation episode's round and index in it (its target's seed)
+    evaluation_index: int | None = None
     action: np.ndarray | None = None
     transitions: list[Transition] = field(default_factory=list)
     episode_return: float = 0.0
@@ -172,7 +178,13 @@ class OnlineLoop:
         self.resent_commands = 0
         self._last_command_at = -math.inf
         self._reported_episodes = 0  # training and act-only episodes: the progress-line cadence (not evaluations)
-        self._dual_episodes = 0  # dual-phase episodes completed (training and evaluation): the evaluation cadence
+        # Evaluation rounds: after every eval_every_episodes dual training episodes, eval_episodes greedy
+        # episodes whose resets reseed the sim with eval_seed + i (fixed targets, the benchmark's first ones).
+        self._dual_trained_since_round = 0
+        self._evaluation_round = 0
+        self._evaluation_left = 0  # episodes of the current round still to finish
+        self._planned_evaluation: int | None = None  # index of the evaluation the pending/last reset is for
+        self._reseed_training = False  # a round ended: reseed the training stream with the next reset
         self._recent_returns: deque[float] = deque(maxlen=10)  # of training episodes
         self._last_eval_return: float | None = None
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
@@ -276,8 +288,11 @@ class OnlineLoop:
             return
         self._episode = None
         self._waiting_since = self._clock()
-        if episode.phase == "dual":
-            self._dual_episodes += 1
+        if episode.evaluation:
+            self._evaluation_left = max(0, self._evaluation_left - 1)
+            self._reseed_training = self._evaluation_left == 0
+        elif episode.phase == "dual" and episode.training:
+            self._dual_trained_since_round += 1
         if self.settings.realtime:
             self._request_reset()
             self._training_queue.put(episode)
@@ -301,13 +316,12 @@ class OnlineLoop:
                     self._actor, self._staged_actor = self._staged_actor, self._actor
                     self._staged_fresh = False
                 phase = self._staged_phase
-        every_eval = self.settings.eval_every_episodes
         training = self._agent.training
-        # Warm-up and pretrain act uniformly by design: only a dual-phase policy is worth evaluating.
-        evaluation = (phase == "dual" and training and every_eval > 0
-                      and (self._dual_episodes + 1) % every_eval == 0)
+        index = self._planned_evaluation if training else None
         self._episode = Episode(phase=phase, state=state, agent_generation=self._agent_generation,
-                                evaluation=evaluation, training=training)
+                                evaluation=index is not None, training=training,
+                                evaluation_round=None if index is None else self._evaluation_round,
+                                evaluation_index=index)
         self._act(self._episode)
         self._reset_times.append(self._last_command_at - self._reset_requested_at)
 
@@ -335,9 +349,36 @@ class OnlineLoop:
     def _request_reset(self) -> None:
         if self._reset_pending:
             return
-        if self._ports.request_reset():
+        index, seed = self._plan_next_episode()
+        if self._ports.request_reset(seed):
             self._reset_pending = True
             self._reset_requested_at = self._clock()
+            self._planned_evaluation = index
+            if index is None and seed is not None:
+                self._reseed_training = False
+
+    def _plan_next_episode(self) -> tuple[int | None, int | None]:
+        """(evaluation index or None, sim seed for the reset or None) of the episode the next reset starts.
+
+        Warm-up and pretrain act uniformly by design: only a dual-phase policy is worth evaluating. A
+        round's episodes reset with eval_seed + i; the first training episode after a round reseeds the
+        training stream (from the agent's seed and the round), so training targets do not repeat the
+        evaluation targets' stream.
+        """
+        settings, agent = self.settings, self._agent
+        phase = self._staged_phase if settings.realtime else agent.phase
+        if (self._evaluation_left == 0 and settings.eval_every_episodes > 0 and settings.eval_episodes > 0
+                and phase == "dual" and agent.training
+                and self._dual_trained_since_round >= settings.eval_every_episodes):
+            self._evaluation_left, self._dual_trained_since_round = settings.eval_episodes, 0
+            self._evaluation_round += 1
+        if self._evaluation_left > 0 and agent.training:
+            index = settings.eval_episodes - self._evaluation_left
+            return index, settings.eval_seed + index
+        if self._reseed_training:
+            sequence = np.random.SeedSequence([agent.config.seed, self._evaluation_round])
+            return None, int(sequence.generate_state(1)[0] >> 1)
+        return None, None
 
     def on_reset_done(self, success: bool, message: str) -> None:
         """The answer to the reset in flight: its message holds the stamp of the state the reset published."""
@@ -412,15 +453,18 @@ class OnlineLoop:
             if episode.agent_generation != self._agent_generation:
                 self.discarded_episodes += 1  # collected before a checkpoint load: not the loaded agent's
                 return
+            detection = None
             if episode.evaluation or not episode.training:
                 losses = {"flow_loss": None, "retrieval_loss": None, "retrieval_lr": agent.retrieval_lr}
             else:
                 for t in episode.transitions:
                     agent.observe(t.obs, t.action, t.reward, t.next_obs, t.episode_end, t.distance)
                 losses = agent.end_episode()
+                detection = agent.last_detection
             record = EpisodeRecord(
                 episode=agent.episodes, env_steps=agent.env_steps, episode_return=episode.episode_return,
                 phase=episode.phase, evaluation=episode.evaluation, training=episode.training, losses=losses,
+                evaluation_round=episode.evaluation_round, evaluation_index=episode.evaluation_index,
                 buffer_size=agent.buffer_size, sim_time=episode.state.stamp * 1e-9,
                 pretrain_env_steps=(agent.pretrain_env_steps
                                     if agent.phase == "pretrain" or episode.phase == "pretrain" else None))
@@ -439,10 +483,26 @@ class OnlineLoop:
         elif episode.training:
             self._last_losses = losses
             self._recent_returns.append(episode.episode_return)
+        if detection is not None:
+            self._report_detection(detection, record.sim_time)
         # The episode record last: whoever waits for it (the main job) has the return and the phase by then.
         self._publish_phase(phase)
         self._ports.publish_episode(record, episode.episode_return if trained else None)
         self._log_progress(record)
+
+    def _report_detection(self, detection: dict[str, Any], sim_time: float | None) -> None:
+        """Publish and log a change of the arm the agent's fault monitor detected."""
+        record = AdaptationRecord(
+            kind=detection["kind"], env_step=detection["env_step"], change_step=detection["change_step"],
+            signal=detection["signal"], baseline=detection["baseline"], statistic=detection["statistic"],
+            reacting_until=self._agent.monitor.reacting_until if self._agent.config.reaction else detection["env_step"],
+            sim_time=sim_time)
+        self._ports.publish_adaptation(record)
+        reaction = (f"reacting until env step {record.reacting_until}" if record.reacting_until > record.env_step
+                    else "reaction off")
+        self._ports.log("warning", f"fault monitor: {record.kind} of the arm detected at env step {record.env_step} "
+                        f"(began near {record.change_step}; G error {record.signal:.4g}, baseline "
+                        f"{record.baseline:.4g}); {reaction}")
 
     def _log_progress(self, record: EpisodeRecord) -> None:
         if record.evaluation:  # rare and the figure users look for: always logged
@@ -542,6 +602,10 @@ class OnlineLoop:
         if self.dropped_states:
             problems.append(f"{self.dropped_states} invalid states dropped (last: {self._last_drop_reason})")
         agent = self._agent
+        if agent.config.reaction and agent.monitor.reacting(agent.env_steps):
+            problems.append(f"adapting to a change of the arm detected near env step {agent.monitor.reacting_from} "
+                            f"(until {agent.monitor.reacting_until})")
+        last_detection = agent.detections[-1] if agent.detections else None
         values = {
             "mode": "realtime" if self.settings.realtime else "lockstep",
             "variant": agent.config.variant,
@@ -555,6 +619,8 @@ class OnlineLoop:
             "dropped_states": str(self.dropped_states),
             "last_drop_reason": self._last_drop_reason,
             "discarded_episodes": str(self.discarded_episodes),
+            "detections": str(len(agent.detections)),
+            "last_detection": "" if last_detection is None else f"{last_detection['kind']} at {last_detection['env_step']}",
             "resent_commands": str(self.resent_commands),
             "sim_connected": str(self.sim_heard).lower(),
             "training_backlog": str(self._training_queue.qsize()),

@@ -22,10 +22,11 @@ from rclpy.parameter import Parameter
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
+from rcl_interfaces.srv import SetParameters
 from std_srvs.srv import Trigger
 
 from winflow_common import graph
-from winflow_common.graph import EpisodeRecord, qos
+from winflow_common.graph import AdaptationRecord, EpisodeRecord, qos
 from winflow_common.node_main import InvalidParameterError, spin_node
 from winflow_ros import task
 from winflow_ros.flownets import RUNTIME_FIELDS, CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig
@@ -38,7 +39,8 @@ STATE_TOPICS = (graph.JOINT_STATES, graph.TARGET, graph.FINGERTIP)
 WATCHDOG_PERIOD = 0.25  # s (wall)
 DIAGNOSTICS_PERIOD = 1.0  # s (wall)
 WARNING_PERIOD = 5.0  # s (wall) between two repeats of one warning
-RUNTIME_NODE_FIELDS = ("eval_every_episodes", "log_every_episodes", "checkpoint_every_episodes")
+RUNTIME_NODE_FIELDS = ("eval_every_episodes", "eval_episodes", "eval_seed", "log_every_episodes",
+                       "checkpoint_every_episodes")
 
 
 def checkpoint_directory(value: str, node_name: str) -> Path:
@@ -75,8 +77,11 @@ class PolicyNode(Node):
         self._episode_pub = self.create_publisher(String, graph.EPISODES.name, qos(graph.EPISODES))
         self._return_pub = self.create_publisher(Float64, graph.EPISODE_RETURNS.name, qos(graph.EPISODE_RETURNS))
         self._phase_pub = self.create_publisher(String, graph.PHASE.name, qos(graph.PHASE))
+        self._adaptation_pub = self.create_publisher(String, graph.ADAPTATION.name, qos(graph.ADAPTATION))
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, graph.DIAGNOSTICS.name, qos(graph.DIAGNOSTICS))
         self._reset_client = self.create_client(Trigger, f"{self._param('sim_node')}/reset")
+        # A seeded reset (an evaluation episode's fixed target) sets the sim's seed parameter first.
+        self._sim_parameters_client = self.create_client(SetParameters, f"{self._param('sim_node')}/set_parameters")
         self._reset_future: Future | None = None
         self._loop = OnlineLoop(self._initial_agent(settings.checkpoint_path), settings, self)
 
@@ -119,10 +124,17 @@ class PolicyNode(Node):
         self.declare_parameter("checkpoint_every_episodes", 0, ParameterDescriptor(
             description="write a checkpoint every this many trained episodes; 0: only on ~/save_checkpoint",
             integer_range=[IntegerRange(from_value=0, to_value=1_000_000, step=1)]))
-        self.declare_parameter("eval_every_episodes", 10, ParameterDescriptor(
-            description="every Nth dual-phase episode (with training on) is an evaluation episode: argmax of F, "
-                        "not stored, no update after it; 0: never",
+        self.declare_parameter("eval_every_episodes", 20, ParameterDescriptor(
+            description="after every N dual-phase training episodes (with training on), an evaluation round: "
+                        "eval_episodes episodes with the argmax of F, not stored, no update after them; 0: never",
             integer_range=[IntegerRange(from_value=0, to_value=1_000_000, step=1)]))
+        self.declare_parameter("eval_episodes", 5, ParameterDescriptor(
+            description="episodes of an evaluation round; episode i resets the sim with seed eval_seed + i "
+                        "(fixed targets, the benchmark's first evaluation episodes)",
+            integer_range=[IntegerRange(from_value=1, to_value=1_000, step=1)]))
+        self.declare_parameter("eval_seed", task.EVAL_SEED, ParameterDescriptor(
+            description="sim reset seed of a round's first evaluation episode (the benchmark's: 1000000)",
+            integer_range=[IntegerRange(from_value=0, to_value=2**31 - 2_000, step=1)]))
         self.declare_parameter("log_every_episodes", 10, ParameterDescriptor(
             description="one progress log line every this many episodes",
             integer_range=[IntegerRange(from_value=1, to_value=1_000_000, step=1)]))
@@ -199,13 +211,35 @@ class PolicyNode(Node):
     def send_command(self, action: np.ndarray) -> None:
         self._command_pub.publish(Float64MultiArray(data=[float(a) for a in action]))
 
-    def request_reset(self) -> bool:
-        if not self._reset_client.service_is_ready():
-            self.get_logger().warning(f"waiting for {self._reset_client.srv_name}", throttle_duration_sec=WARNING_PERIOD)
-            return False
+    def request_reset(self, seed: int | None = None) -> bool:
+        clients = [self._reset_client] + ([self._sim_parameters_client] if seed is not None else [])
+        for client in clients:
+            if not client.service_is_ready():
+                self.get_logger().warning(f"waiting for {client.srv_name}", throttle_duration_sec=WARNING_PERIOD)
+                return False
+        if seed is None:
+            self._call_reset()
+        else:
+            request = SetParameters.Request(parameters=[Parameter("seed", value=seed).to_parameter_msg()])
+            self._reset_future = self._sim_parameters_client.call_async(request)
+            self._reset_future.add_done_callback(self._on_seed_set)
+        return True
+
+    def _call_reset(self) -> None:
         self._reset_future = self._reset_client.call_async(Trigger.Request())
         self._reset_future.add_done_callback(self._on_reset_done)
-        return True
+
+    def _on_seed_set(self, future: Future) -> None:
+        if future is not self._reset_future:
+            return  # abandoned
+        response = future.result()
+        results = [] if response is None else list(response.results)
+        if not results or not results[0].successful:
+            self._reset_future = None
+            reason = "no answer" if response is None else (results[0].reason if results else "no result")
+            self._loop.on_reset_done(False, f"setting the sim's seed failed: {reason}")
+            return
+        self._call_reset()
 
     def _on_reset_done(self, future: Future) -> None:
         if future is not self._reset_future:
@@ -217,7 +251,8 @@ class PolicyNode(Node):
 
     def abandon_reset(self) -> None:
         if self._reset_future is not None:
-            self._reset_client.remove_pending_request(self._reset_future)
+            for client in (self._reset_client, self._sim_parameters_client):
+                client.remove_pending_request(self._reset_future)
             self._reset_future = None
 
     def publish_episode(self, record: EpisodeRecord, training_return: float | None) -> None:
@@ -227,6 +262,9 @@ class PolicyNode(Node):
 
     def publish_phase(self, phase: str) -> None:
         self._phase_pub.publish(String(data=phase))
+
+    def publish_adaptation(self, record: AdaptationRecord) -> None:
+        self._adaptation_pub.publish(String(data=record.to_json()))
 
     def log(self, level: str, message: str) -> None:
         # One call site per severity: rclpy's logger refuses a call site whose severity changes.

@@ -18,6 +18,9 @@ EPISODE_STEPS = 50
 # standard error 0.15, over 1000 resets of ReacherFaultEnv (seeds 10000-10999). The level a policy
 # must beat to control the arm at all; test_task.py re-measures it.
 ZERO_TORQUE_RETURN = -11.8
+# Evaluation episode i resets with EVAL_SEED + i: the same targets for every run, offline (the
+# benchmark's 10 evaluation episodes) and online (the policy node's evaluation rounds, the first 5 of them).
+EVAL_SEED = 1_000_000
 OBSERVATION_SIZE = 10
 ACTION_SIZE = N_ACTUATORS  # one normalised torque per joint
 

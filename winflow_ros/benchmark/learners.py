@@ -107,6 +107,10 @@ class FlowNetsLearner:
     def method_config(self) -> dict[str, Any]:
         return self.agent.config.to_dict()
 
+    def detections(self) -> list[dict[str, Any]]:
+        """The agent's fault detections (adaptation.FaultMonitor records; env_step is the run's env step)."""
+        return [dict(record) for record in self.agent.detections]
+
     def extra_counters(self) -> dict[str, Any]:
         """Also the sampled return: mean dense return of the last SAMPLED_EPISODES dual-phase training
         episodes (null when there were none)."""
@@ -242,6 +246,10 @@ class SB3Learner:
     def extra_counters(self) -> dict[str, Any]:
         return {}
 
+    def detections(self) -> None:
+        """SB3 methods have no fault detector."""
+        return None
+
 
 def _plain(value: Any) -> Any:
     """A JSON-friendly version of a hyperparameter value."""
@@ -281,6 +289,8 @@ class Learner(Protocol):
     def method_config(self) -> dict[str, Any]: ...
 
     def extra_counters(self) -> dict[str, Any]: ...
+
+    def detections(self) -> list[dict[str, Any]] | None: ...
 
 
 def learner_class(method: str) -> type[FlowNetsLearner] | type[SB3Learner]:

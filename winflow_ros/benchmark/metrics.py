@@ -167,3 +167,37 @@ def curve_metrics(steps: Sequence[int], means: Sequence[float], settings: Sample
         "final_evaluations": final.n,
         "sample_efficiency_steps": efficiency,
     }
+
+
+def recovery_threshold(reference: float, zero_torque: float, tolerance: float = 0.1) -> float:
+    """The return a curve must reach to count as recovered: within `tolerance` of the reference's margin
+    over zero torque when the reference is above zero torque (so falling back to zero torque never
+    counts), else within tolerance x |reference| of it."""
+    if not (math.isfinite(reference) and math.isfinite(zero_torque) and tolerance >= 0):
+        raise ValueError(f"recovery threshold needs finite levels and tolerance >= 0, got {reference}, {zero_torque}, {tolerance}")
+    if reference > zero_torque:
+        return reference - tolerance * (reference - zero_torque)
+    return reference - tolerance * abs(reference)
+
+
+def steps_to_recover(steps: Sequence[int], values: Sequence[float], threshold: float, window: int = 1) -> int | None:
+    """Steps (of the given axis, counted from the switch) until the curve reaches the threshold and stays there.
+
+    With window means w_i = mean(values[i .. i+W-1]), recovery is at steps[i + W - 1] for the smallest i
+    such that every w_k with k >= i is at or above the threshold: a window that touches the threshold
+    and falls back is no recovery. None when the last window is below it or the curve is shorter than W.
+    """
+    step_array = np.asarray(steps, dtype=np.int64)
+    value_array = _finite_array(values, "values")
+    if step_array.shape != value_array.shape:
+        raise ValueError(f"steps ({step_array.size}) and values ({value_array.size}) differ in length")
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+        raise ValueError(f"recovery window must be an integer >= 1, got {window!r}")
+    if value_array.size < window:
+        return None
+    window_means = np.convolve(value_array, np.ones(window) / window, mode="valid")
+    below = np.flatnonzero(window_means < threshold - 1e-12)
+    if below.size and below[-1] == window_means.size - 1:
+        return None
+    first = 0 if below.size == 0 else int(below[-1]) + 1
+    return int(step_array[first + window - 1])

@@ -234,6 +234,7 @@ class _Run:
             "method_config": self.learner.method_config(),
             "env_steps": self.learner.env_steps,
             "counters": self.learner.extra_counters(),
+            "detections": self.learner.detections(),
             "timing": {
                 **dataclasses.asdict(timing),
                 "train_s": train_s,

@@ -32,7 +32,7 @@ CONDITION_FAULTS = {"normal": "none", **{name: name for name, effects in FAULTS.
 CONDITIONS: tuple[str, ...] = tuple(CONDITION_FAULTS)
 EPISODE_STEPS = task.EPISODE_STEPS
 DEFAULT_EVAL_EPISODES = 10
-DEFAULT_EVAL_SEED = 1_000_000  # eval episode i resets with eval_seed + i: the same 10 targets for every run
+DEFAULT_EVAL_SEED = task.EVAL_SEED  # eval episode i resets with eval_seed + i: the same 10 targets for every run
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ never shifts the training stream, and one numpy generator for replay sampling.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import random
 from pathlib import Path
@@ -30,6 +31,7 @@ import numpy as np
 import torch
 
 from winflow_ros.flownets import checkpoint
+from winflow_ros.flownets.adaptation import BatchPlan, FaultMonitor, detector_settings
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.config import RUNTIME_FIELDS, VARIANT_TABLE, WINFlowNetsConfig
 from winflow_ros.flownets.losses import (
@@ -109,7 +111,7 @@ class FlowActor:
         """Take the agent's current flow network and phase."""
         flow = copy.deepcopy(agent.flow)
         flow.requires_grad_(False)
-        self._flow, self._uniform, self._scale = flow, agent.acts_uniformly, log_flow_scale(agent.config)
+        self._flow, self._uniform, self._scale = flow, agent.acts_uniformly, agent.sampling_scale
         self._precision = agent.config.matmul_precision
 
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
@@ -167,6 +169,9 @@ class WINFlowNetsAgent:
         self.flow_updates = 0
         self.retrieval_updates = 0
         self._actors_made = 0
+        # Fault detection on G's error and the reaction's batch plan (adaptation.py).
+        self.monitor = FaultMonitor(detector_settings(config))
+        self.last_detection: dict[str, Any] | None = None  # what the last end_episode() detected, if anything
 
     # ----------------------------------------------------------------- state
     @property
@@ -243,9 +248,19 @@ class WINFlowNetsAgent:
         generator = self._eval_rng if deterministic else self._act_rng
         config = self.config
         return select_action(
-            self.flow, state, self.action_dim, config.candidate_actions, log_flow_scale(config),
+            self.flow, state, self.action_dim, config.candidate_actions, self.sampling_scale,
             self.acts_uniformly, deterministic, generator, config.matmul_precision,
         )
+
+    @property
+    def sampling_scale(self) -> float:
+        """The log-flow scale of training actions: log_flow_scale, divided by adapt_sampling_temperature
+        while the agent reacts to a detected change (wider sampling while F's values are stale)."""
+        config = self.config
+        scale = log_flow_scale(config)
+        if config.reaction and self.monitor.reacting(self.env_steps):
+            return scale / config.adapt_sampling_temperature
+        return scale
 
     def make_actor(self) -> FlowActor:
         """An independent actor (own copy of F, own seeded generator); refresh it with actor.sync_from(agent)."""
@@ -299,6 +314,7 @@ class WINFlowNetsAgent:
         """
         losses: dict[str, float | None] = {"flow_loss": None, "retrieval_loss": None}
         self._episode_ended = False
+        self.last_detection = None
         episode_length = self._collecting_buffer().close_episode() if self._training else 0
         if episode_length == 0:
             return {**losses, "retrieval_lr": self.retrieval_lr}
@@ -323,25 +339,46 @@ class WINFlowNetsAgent:
                 self._phase = "dual"
                 self._set_retrieval_lr(config.retrieval_lr)
             return {**losses, "retrieval_lr": ramped_lr}
-        losses["flow_loss"] = self._train_flow(config.flow_updates_per_episode)
+        self.last_detection = self._test_for_faults(episode_length)
+        plan = self.monitor.plan(config, self.env_steps, self._flow_buffer.size)
+        losses["flow_loss"] = self._train_flow(plan.flow_updates, plan)
         if not self._retrieval_frozen:
-            losses["retrieval_loss"] = self._train_retrieval(config.retrieval_updates_per_episode)
+            losses["retrieval_loss"] = self._train_retrieval(plan.retrieval_updates, plan)
         return {**losses, "retrieval_lr": self.retrieval_lr}
+
+    @property
+    def detections(self) -> list[dict[str, Any]]:
+        """Every change of the arm detected so far (adaptation.FaultMonitor records), oldest first."""
+        return self.monitor.detections
+
+    def _test_for_faults(self, episode_length: int) -> dict[str, Any] | None:
+        """Feed the episode just closed (not yet trained on) to the fault monitor; its detection, if any."""
+        obs, action, next_obs = self._flow_buffer.last_transitions(episode_length)
+        config = self.config
+        with matmul_precision(config.matmul_precision):
+            return self.monitor.observe_episode(
+                self.retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs),
+                self.env_steps, config.adapt_steps if config.reaction else 0,
+            )
 
     # ----------------------------------------------------------------- updates
     def _set_retrieval_lr(self, lr: float) -> None:
         for group in self.retrieval_optimizer.param_groups:
             group["lr"] = lr
 
-    def _train_retrieval(self, updates: int) -> float | None:
-        """updates Adam steps of G on uniform transition batches of its buffer; the mean loss."""
+    def _train_retrieval(self, updates: int, plan: BatchPlan | None = None) -> float | None:
+        """updates Adam steps of G on transition batches of its buffer (recent share per plan); the mean loss."""
         if updates == 0 or self._retrieval_buffer.size == 0:
             return None
+        size = self.config.retrieval_batch_size
+        # The reaction's window counts the shared buffer's newest transitions; G's own buffer gets none.
+        shared = plan is not None and self._retrieval_buffer is self._flow_buffer
+        recent, recent_count = (plan.recent_window, round(plan.retrieval_recent_fraction * size)) if shared else (0, 0)
         total = 0.0
         with matmul_precision(self.config.matmul_precision):
             for _ in range(updates):
                 obs, action, next_obs = self._retrieval_buffer.sample_transitions(
-                    self.config.retrieval_batch_size, self._replay_rng
+                    size, self._replay_rng, recent, recent_count
                 )
                 loss = retrieval_loss(
                     self.retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs)
@@ -353,20 +390,24 @@ class WINFlowNetsAgent:
         self.retrieval_updates += updates
         return total / updates
 
-    def _sample_flow_batch(self) -> FlowBatch:
+    def _sample_flow_batch(self, plan: BatchPlan) -> FlowBatch:
         config = self.config
         if config.flow_batch == "episodes":
             batch = self._flow_buffer.sample_episodes(config.flow_batch_episodes, self._replay_rng)
         else:
-            batch = self._flow_buffer.sample_steps(config.flow_batch_size, self._replay_rng)
+            recent_count = round(plan.recent_fraction * config.flow_batch_size) if plan.recent_window else 0
+            batch = self._flow_buffer.sample_steps(
+                config.flow_batch_size, self._replay_rng, plan.recent_window, recent_count
+            )
         return FlowBatch.from_numpy(batch)
 
-    def _flow_loss(self, batch: FlowBatch) -> torch.Tensor:
+    def _flow_loss(self, batch: FlowBatch, plan: BatchPlan) -> torch.Tensor:
         config = self.config
         if config.flow_reward == "exp_return":
-            return soft_flow_matching_loss(
-                self.flow, self.target_flow, self.retrieval, batch, SoftFlowSettings.from_config(config), self._act_rng,
-            )
+            settings = SoftFlowSettings.from_config(config)
+            if plan.recent_window and plan.replace_stale_edges:
+                settings = dataclasses.replace(settings, drop_stale_observed=True)
+            return soft_flow_matching_loss(self.flow, self.target_flow, self.retrieval, batch, settings, self._act_rng)
         reward = flow_reward(
             config.flow_reward, batch.reward, batch.distance, batch.terminal,
             config.reward_temperature, config.sparse_reward_min,
@@ -377,16 +418,16 @@ class WINFlowNetsAgent:
             self._act_rng,
         )
 
-    def _train_flow(self, updates: int) -> float | None:
+    def _train_flow(self, updates: int, plan: BatchPlan) -> float | None:
         """updates Adam steps of F on batches of its buffer (then a Polyak step of its copy); the mean loss."""
         if updates == 0 or self._flow_buffer.episodes == 0:
             return None
         polyak = self.config.flow_reward == "exp_return"
-        rate = self.config.target_update_rate
+        rate = plan.target_update_rate
         total = 0.0
         with matmul_precision(self.config.matmul_precision):
             for _ in range(updates):
-                loss = self._flow_loss(self._sample_flow_batch())
+                loss = self._flow_loss(self._sample_flow_batch(plan), plan)
                 self.flow_optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.flow_optimizer.step()
@@ -418,6 +459,7 @@ class WINFlowNetsAgent:
             "retrieval_frozen": self._retrieval_frozen,
             "training": self._training,
             "episode_ended": self._episode_ended,
+            "monitor": self.monitor.state_dict(),
             "counters": {
                 "env_steps": self.env_steps, "episodes": self.episodes, "pretrain_env_steps": self.pretrain_env_steps,
                 "flow_updates": self.flow_updates, "retrieval_updates": self.retrieval_updates,
@@ -472,6 +514,7 @@ class WINFlowNetsAgent:
         self.retrieval.requires_grad_(not self._retrieval_frozen)
         self._training = bool(state["training"])
         self._episode_ended = bool(state["episode_ended"])
+        self.monitor.load_state_dict(state["monitor"], self.retrieval)
         counters = state["counters"]
         self.env_steps = int(counters["env_steps"])
         self.episodes = int(counters["episodes"])

@@ -29,6 +29,7 @@ class TrajectoryBatch:
     next_action: np.ndarray  # (B, L, A) a_{t+1} (zeros at the last step)
     terminal: np.ndarray     # (B, L) bool: s_{t+1} is the episode's last state
     mask: np.ndarray         # (B, L) bool: a real step, not padding
+    stale: np.ndarray        # (B, L) bool: older than the recent window asked for (all False without one)
 
 
 class EpisodeReplayBuffer:
@@ -114,11 +115,31 @@ class EpisodeReplayBuffer:
         self._episode_head = (self._episode_head + 1) % self.capacity
         self._episode_count -= 1
 
-    def sample_transitions(self, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(obs, action, next_obs) of count transitions drawn uniformly with replacement."""
+    def _sample_index(self, count: int, rng: np.random.Generator, recent: int, recent_count: int) -> np.ndarray:
+        """count slots with replacement: recent_count of them uniform among the newest `recent` transitions,
+        the others uniform over the whole buffer (no recent draws: exactly the uniform sampler's stream)."""
         if self._filled == 0:
             raise ValueError("cannot sample transitions from an empty replay buffer")
-        index = rng.integers(0, self._filled, size=count)
+        if recent_count == 0:
+            return rng.integers(0, self._filled, size=count)
+        if not 1 <= recent <= self._filled or not 0 < recent_count <= count:
+            raise ValueError(f"recent window {recent} / count {recent_count} outside the buffer ({self._filled}) or batch ({count})")
+        uniform = rng.integers(0, self._filled, size=count - recent_count)
+        newest = (self._next - 1 - rng.integers(0, recent, size=recent_count)) % self.capacity
+        return np.concatenate([uniform, newest])
+
+    def last_transitions(self, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(obs, action, next_obs) of the newest count transitions, oldest first (the episode just closed)."""
+        if not 1 <= count <= self._filled:
+            raise ValueError(f"cannot take the last {count} transitions of a buffer holding {self._filled}")
+        index = (self._next - count + np.arange(count)) % self.capacity
+        return self.obs[index], self.action[index], self.next_obs[index]
+
+    def sample_transitions(
+        self, count: int, rng: np.random.Generator, recent: int = 0, recent_count: int = 0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(obs, action, next_obs) of count transitions drawn with replacement (recent_count of the newest `recent`)."""
+        index = self._sample_index(count, rng, recent, recent_count)
         return self.obs[index], self.action[index], self.next_obs[index]
 
     def sample_episodes(self, count: int, rng: np.random.Generator) -> TrajectoryBatch:
@@ -133,24 +154,30 @@ class EpisodeReplayBuffer:
         # Padding repeats the last real step, so gathered values stay finite; the mask drops them.
         index = (starts[:, None] + np.minimum(steps[None, :], lengths[:, None] - 1)) % self.capacity
         has_next = steps[None, :] < lengths[:, None] - 1
-        return self._gather(index, has_next, terminal=mask & ~has_next, mask=mask)
+        return self._gather(index, has_next, terminal=mask & ~has_next, mask=mask, recent=0)
 
-    def sample_steps(self, count: int, rng: np.random.Generator) -> TrajectoryBatch:
-        """count transitions drawn uniformly with replacement, as a batch of one-step trajectories (count, 1).
+    def sample_steps(
+        self, count: int, rng: np.random.Generator, recent: int = 0, recent_count: int = 0
+    ) -> TrajectoryBatch:
+        """count transitions drawn with replacement, as a batch of one-step trajectories (count, 1).
 
+        recent_count of them are drawn among the newest `recent` transitions, the others uniformly;
+        with a recent window, `stale` marks the drawn transitions older than it.
         next_action is the action stored after the transition when it belongs to the same episode
         (zeros at an episode end and for the newest transition of the episode in progress).
         """
-        if self._filled == 0:
-            raise ValueError("cannot sample transitions from an empty replay buffer")
-        index = rng.integers(0, self._filled, size=count)[:, None]
+        index = self._sample_index(count, rng, recent, recent_count)[:, None]
         ends = self.episode_end[index]
         has_next = ~ends & ((index + 1) % self.capacity != self._next)
-        return self._gather(index, has_next, terminal=ends, mask=np.ones_like(ends))
+        return self._gather(index, has_next, terminal=ends, mask=np.ones_like(ends), recent=recent)
 
-    def _gather(self, index: np.ndarray, has_next: np.ndarray, terminal: np.ndarray, mask: np.ndarray) -> TrajectoryBatch:
+    def _gather(
+        self, index: np.ndarray, has_next: np.ndarray, terminal: np.ndarray, mask: np.ndarray, recent: int
+    ) -> TrajectoryBatch:
         """The batch of the transitions at index (B, L); next_action is the following slot's action where has_next."""
         next_action = np.where(has_next[..., None], self.action[(index + 1) % self.capacity], 0.0).astype(np.float32)
+        age = (self._next - 1 - index) % self.capacity  # 0: the newest transition
+        stale = age >= recent if recent else np.zeros(index.shape, dtype=bool)
         return TrajectoryBatch(
             obs=self.obs[index],
             action=self.action[index],
@@ -160,6 +187,7 @@ class EpisodeReplayBuffer:
             next_action=next_action,
             terminal=terminal,
             mask=mask,
+            stale=stale,
         )
 
     def state_dict(self) -> dict[str, Any]:

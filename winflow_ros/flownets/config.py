@@ -24,6 +24,9 @@ RUNTIME_FIELDS = frozenset({
     "flow_batch_episodes", "flow_updates_per_episode", "retrieval_batch_size", "retrieval_updates_per_episode",
     "flow_beta", "discount", "target_update_rate", "control_cost", "flow_batch", "flow_batch_size", "inflow_edges",
     "outflow_actions", "outflow_local_actions", "outflow_local_width",
+    "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_target_rate", "adapt_retrieval_updates",
+    "adapt_retrieval_recent_fraction", "adapt_replace_stale_edges", "adapt_sampling_temperature",
+    "adapt_flow_updates_per_episode",
 })
 
 
@@ -157,10 +160,25 @@ class WINFlowNetsConfig:
     pretrain_steps: int = _int(10_000, 1)                   # cflownets: uniform transitions for G's data set
     pretrain_updates: int = _int(2_000, 0)                  # cflownets: G updates before freezing it
 
+    # Fault detection and the reaction to it (adaptation.py; docs/learning.md, "Adapting to faults").
+    detector_threshold: float = _positive(8.0)     # CUSUM threshold h, in spreads of log G error
+    detector_drift: float = _positive(1.0)         # CUSUM drift k, in spreads (must stay below 3, the z clip)
+    reaction: bool = _field(True, _Rule(bool))     # react to a detection (False: detect only)
+    adapt_steps: int = _int(5_000, 0, 10_000_000)  # env steps of reaction after a detection (0: none)
+    adapt_recent_fraction: float = _field(0.5, _Rule(float, 0.0, 1.0))  # batch share from since the change
+    adapt_target_rate: float = _positive(0.005, 1.0)  # Polyak rate of F's outflow copy while reacting
+    adapt_retrieval_updates: int = _int(50, 0, 10_000)  # G updates per episode while reacting
+    adapt_retrieval_recent_fraction: float = _field(1.0, _Rule(float, 0.0, 1.0))  # G's batch share from since the change
+    adapt_replace_stale_edges: bool = _field(False, _Rule(bool))  # stale steps: G's parents, not the observed edge
+    adapt_sampling_temperature: float = _field(1.0, _Rule(float, 1.0, 100.0))  # training actions' softmax temperature while reacting
+    adapt_flow_updates_per_episode: int = _int(50, 0, 10_000)  # F updates per episode while reacting
+
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
             rule: _Rule = field.metadata["rule"]
             object.__setattr__(self, field.name, rule.check(field.name, getattr(self, field.name)))
+        if self.detector_drift >= 3.0:
+            raise ValueError(f"detector_drift must be below 3 (the CUSUM's z clip), got {self.detector_drift:g}")
         if self.retrieval_lr_start > self.retrieval_lr:
             raise ValueError(
                 f"retrieval_lr_start must be at most retrieval_lr ({self.retrieval_lr:g}), got {self.retrieval_lr_start:g}"

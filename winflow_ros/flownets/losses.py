@@ -36,6 +36,7 @@ class FlowBatch:
     distance: torch.Tensor
     terminal: torch.Tensor
     mask: torch.Tensor
+    stale: torch.Tensor | None = None  # (B, L) bool: transitions from before a detected change of the arm
 
     @classmethod
     def from_numpy(cls, batch: TrajectoryBatch) -> FlowBatch:
@@ -169,6 +170,7 @@ class SoftFlowSettings:
     inflow_edges: str = "retrieved"
     local_actions: int = 0  # outflow_local_actions
     local_width: float = 0.2  # outflow_local_width
+    drop_stale_observed: bool = False  # the reaction's adapt_replace_stale_edges: G's parents only for stale steps
 
     @classmethod
     def from_config(cls, config: Any) -> SoftFlowSettings:
@@ -241,6 +243,13 @@ def soft_flow_matching_loss(
     edge_values = flow(in_states, in_actions) - edge_rewards
     if inflow_edges == "per_edge":
         return masked_trajectory_mean(((edge_values - outflow.unsqueeze(-1)) ** 2).mean(-1), batch.mask)
+    if settings.drop_stale_observed and batch.stale is not None:
+        # A transition from before a change of the arm is a parent edge of the old dynamics; G, trained on
+        # the new arm, retrieves parents of the new one: for those steps the inflow holds G's edges only.
+        stale = batch.stale.unsqueeze(-1) & (torch.arange(edge_values.shape[-1]) == 0)
+        scaled = torch.where(stale, torch.full_like(edge_values, -math.inf), beta * edge_values)
+        counts = edge_values.shape[-1] - batch.stale.to(edge_values.dtype)
+        return trajectory_loss((torch.logsumexp(scaled, dim=-1) - torch.log(counts)) / beta, outflow, batch.mask)
     inflow = log_mean_exp(beta * edge_values) / beta
     return trajectory_loss(inflow, outflow, batch.mask)
 

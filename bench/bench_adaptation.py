@@ -1,0 +1,271 @@
+"""Probes of fault detection and reaction: one normal phase per seed, then every reaction config under every fault.
+
+Run from the repository root:
+  .venv/bin/python bench/bench_adaptation.py --seeds 0 1 --normal-steps 15000 --fault-steps 10000 \
+      --config off:reaction=false --config react: --repair-steps 3000 --jobs 2 --out /tmp/adapt.json
+
+Each seed trains the default config (config/winflownets.yaml) on the intact arm for --normal-steps
+(once, cached in --cache), then each --config (changes of runtime fields, applied at the switch) keeps
+training that agent under each fault for --fault-steps, evaluated on the benchmark's 10 evaluation
+episodes under the fault every --eval-every steps, and with --repair-steps the fault is then set back
+to none. Printed: final return (mean of the last 3 evaluations), the detections with their delay from
+the switch (and from the repair), false alarms of the normal phase, paired differences against the
+first config with a 95 % bootstrap CI, and zero torque and a fresh SB3 SAC (--sac) under each fault
+on the same evaluation episodes. docs/learning.md ("Adapting to faults") has the commands and figures.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_learning import default_config, paired_difference, parse_config  # noqa: E402
+from winflow_ros import task  # noqa: E402
+from winflow_ros.benchmark import metrics  # noqa: E402
+from winflow_ros.benchmark.report import reference_levels  # noqa: E402
+from winflow_ros.benchmark.spec import DEFAULT_EVAL_SEED, derived_seed  # noqa: E402
+from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
+from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
+from winflow_ros.gym_env import make_env  # noqa: E402
+
+EVAL_EPISODES = 10
+
+
+def normal_phase(job: tuple[dict[str, Any], int, int, str]) -> dict[str, Any]:
+    """Train the default agent of one seed on the intact arm and save it (reused when already saved)."""
+    base, seed, steps, cache = job
+    torch.set_num_threads(1)
+    path = Path(cache) / f"normal_s{seed}_{steps}.ckpt"
+    if path.exists():
+        agent = WINFlowNetsAgent.load(path)
+        return {"seed": seed, "path": str(path), "false_alarms": len(agent.detections), "seconds": 0.0}
+    started = time.perf_counter()
+    agent = WINFlowNetsAgent(WINFlowNetsConfig.from_dict({**base, "seed": seed}), task.OBSERVATION_SIZE, task.ACTION_SIZE)
+    env = make_env(seed=seed)
+    while agent.env_steps < steps:
+        run_episode(env, agent)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    agent.save(path)
+    seconds = time.perf_counter() - started
+    print(f"  normal phase seed {seed}: {agent.env_steps} steps, {len(agent.detections)} detection(s) ({seconds:.0f} s)", flush=True)
+    return {"seed": seed, "path": str(path), "false_alarms": len(agent.detections), "seconds": seconds}
+
+
+def fault_phase(job: tuple[str, dict[str, Any], int, str, str, int, int, int]) -> dict[str, Any]:
+    """One config under one fault from a seed's normal-phase agent: evaluations, detections, sampled returns."""
+    name, values, seed, fault, path, fault_steps, repair_steps, eval_every = job
+    torch.set_num_threads(1)
+    agent = WINFlowNetsAgent.load(path)
+    agent.config = WINFlowNetsConfig.from_dict({**values, "seed": seed})  # only runtime fields may differ from the saved
+    switch = agent.env_steps
+    env, eval_env = make_env(fault=fault, seed=derived_seed(seed, switch)), make_env(fault=fault)
+    started, curve, sampled = time.perf_counter(), [], []
+    curve.append((0, evaluate(eval_env, agent, EVAL_EPISODES, DEFAULT_EVAL_SEED)[0]))
+    next_eval = switch + eval_every
+    while agent.env_steps < switch + fault_steps:
+        sampled.append(run_episode(env, agent).episode_return)
+        if agent.env_steps >= next_eval:
+            curve.append((agent.env_steps - switch, evaluate(eval_env, agent, EVAL_EPISODES, DEFAULT_EVAL_SEED)[0]))
+            next_eval += eval_every
+    repair = agent.env_steps
+    env.set_fault("none")
+    while agent.env_steps < repair + repair_steps:
+        run_episode(env, agent)
+    detections = [dict(record, after_switch=record["env_step"] - switch, after_repair=record["env_step"] - repair)
+                  for record in agent.detections if record["env_step"] > switch]
+    seconds = time.perf_counter() - started
+    print(f"  {name} {fault} seed {seed}: evals {[round(m, 2) for _, m in curve[-3:]]}, detections "
+          f"{[(d['kind'], d['env_step'] - switch) for d in detections]} ({seconds:.0f} s)", flush=True)
+    return {"name": name, "fault": fault, "seed": seed, "curve": curve, "sampled_final": statistics.fmean(sampled[-20:]),
+            "detections": detections, "repair_step": repair - switch, "seconds": seconds}
+
+
+def fresh_flow(job: tuple[dict[str, Any], int, str, int, int]) -> dict[str, Any]:
+    """The default WINFlowNets trained from scratch under the fault (warm-up included), evaluated like the others."""
+    base, seed, fault, steps, eval_every = job
+    torch.set_num_threads(1)
+    agent = WINFlowNetsAgent(WINFlowNetsConfig.from_dict({**base, "seed": seed}), task.OBSERVATION_SIZE, task.ACTION_SIZE)
+    env, eval_env, curve = make_env(fault=fault, seed=seed), make_env(fault=fault), []
+    while agent.env_steps < steps:
+        run_episode(env, agent)
+        if agent.env_steps % eval_every == 0:
+            curve.append((agent.env_steps, evaluate(eval_env, agent, EVAL_EPISODES, DEFAULT_EVAL_SEED)[0]))
+    print(f"  fresh WINFlowNets {fault} seed {seed}: evals {[round(m, 2) for _, m in curve[-3:]]}", flush=True)
+    return {"name": "fresh WINFlowNets", "fault": fault, "seed": seed, "curve": curve}
+
+
+def fresh_sac(job: tuple[int, str, int, int]) -> dict[str, Any]:
+    """SB3 SAC (defaults) trained from scratch under the fault, evaluated like the flow runs."""
+    from stable_baselines3 import SAC
+
+    from winflow_ros.benchmark.learners import SB3Policy
+
+    seed, fault, steps, eval_every = job
+    torch.set_num_threads(1)
+    model = SAC("MlpPolicy", make_env(fault=fault, seed=seed), seed=seed, device="cpu", buffer_size=steps)
+    eval_env, curve = make_env(fault=fault), []
+    for done in range(eval_every, steps + 1, eval_every):
+        model.learn(total_timesteps=eval_every, reset_num_timesteps=False)
+        curve.append((done, evaluate(eval_env, SB3Policy(model), EVAL_EPISODES, DEFAULT_EVAL_SEED)[0]))
+    print(f"  fresh SAC {fault} seed {seed}: evals {[round(m, 2) for _, m in curve[-3:]]}", flush=True)
+    return {"name": "fresh SAC", "fault": fault, "seed": seed, "curve": curve}
+
+
+def sac_normal_phase(job: tuple[int, int, str]) -> dict[str, Any]:
+    """SB3 SAC (defaults) on the intact arm, saved with its replay buffer (reused when already saved)."""
+    from stable_baselines3 import SAC
+
+    seed, steps, cache = job
+    torch.set_num_threads(1)
+    path = Path(cache) / f"sac_normal_s{seed}_{steps}"
+    if not (path / "replay.pkl").exists():
+        model = SAC("MlpPolicy", make_env(seed=seed), seed=seed, device="cpu", buffer_size=2 * steps)
+        model.learn(total_timesteps=steps)
+        path.mkdir(parents=True, exist_ok=True)
+        model.save(path / "model.zip")
+        model.save_replay_buffer(path / "replay.pkl")
+        print(f"  SAC normal phase seed {seed}: {steps} steps", flush=True)
+    return {"seed": seed, "path": str(path)}
+
+
+def sac_fault_phase(job: tuple[int, str, str, int, int]) -> dict[str, Any]:
+    """A seed's SAC from the end of its normal phase (networks and replay buffer) kept training under the fault."""
+    from stable_baselines3 import SAC
+
+    from winflow_ros.benchmark.learners import SB3Policy
+
+    seed, fault, path, steps, eval_every = job
+    torch.set_num_threads(1)
+    model = SAC.load(Path(path) / "model.zip", env=make_env(fault=fault, seed=derived_seed(seed, 1)), device="cpu")
+    model.load_replay_buffer(Path(path) / "replay.pkl")
+    eval_env = make_env(fault=fault)
+    curve = [(0, evaluate(eval_env, SB3Policy(model), EVAL_EPISODES, DEFAULT_EVAL_SEED)[0])]
+    for done in range(eval_every, steps + 1, eval_every):
+        model.learn(total_timesteps=eval_every, reset_num_timesteps=False)
+        curve.append((done, evaluate(eval_env, SB3Policy(model), EVAL_EPISODES, DEFAULT_EVAL_SEED)[0]))
+    print(f"  transferred SAC {fault} seed {seed}: evals {[round(m, 2) for _, m in curve[-3:]]}", flush=True)
+    return {"name": "transferred SAC", "fault": fault, "seed": seed, "curve": curve}
+
+
+def final(run: dict[str, Any]) -> float:
+    return statistics.fmean(mean for _, mean in run["curve"][-3:])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--normal-steps", type=int, default=15_000)
+    parser.add_argument("--fault-steps", type=int, default=10_000)
+    parser.add_argument("--repair-steps", type=int, default=0, help="env steps on the repaired arm after the fault phase")
+    parser.add_argument("--eval-every", type=int, default=1_000)
+    parser.add_argument("--faults", nargs="+", default=["actuator_damage", "reduced_rom"])
+    parser.add_argument("--config", action="append", help="name:field=value,... (runtime fields, set at the switch)")
+    parser.add_argument("--sac", action="store_true", help="also SB3 SAC trained from scratch under each fault")
+    parser.add_argument("--sac-seeds", type=int, nargs="+", default=None, help="seeds of the SAC runs (default: --seeds)")
+    parser.add_argument("--fresh", action="store_true", help="also the default WINFlowNets from scratch under each fault")
+    parser.add_argument("--sac-transfer", action="store_true",
+                        help="also SB3 SAC trained on the intact arm for --normal-steps, then under each fault")
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--cache", default="/tmp/winflow_adaptation_cache", help="folder of the normal-phase agents")
+    parser.add_argument("--out", default=None, help="write every curve and detection as JSON")
+    parser.add_argument("--from-json", default=None, help="print the tables of a saved --out file instead of running")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    base = default_config().to_dict()  # read once: a config file edited during the run changes nothing
+    configs = [(name, config.to_dict()) for name, config in map(parse_config, args.config or ["default:"])]
+    print(f"adaptation probe: {args.normal_steps} normal + {args.fault_steps} fault (+ {args.repair_steps} repaired) "
+          f"env steps, seeds {args.seeds}, evaluation every {args.eval_every} steps on {EVAL_EPISODES} fixed episodes")
+    zero_torque = {}
+    for fault in args.faults:
+        levels = reference_levels(fault, DEFAULT_EVAL_SEED, EVAL_EPISODES)
+        zero_torque[fault] = levels["zero torque"]
+        print(f"  {fault}: zero torque {levels['zero torque']:.2f}, uniform random {levels['uniform random']:.2f}")
+    if args.from_json:
+        saved = json.loads(Path(args.from_json).read_text())
+        normals, runs = saved["normals"], saved["runs"]
+    else:
+        normals, runs = run_all(args, base, configs)
+    print(f"false alarms in the normal phases: {sum(n['false_alarms'] for n in normals)} over "
+          f"{len(normals) * args.normal_steps} env steps")
+    print_tables(runs, base, configs, zero_torque, args)
+
+
+def run_all(args: argparse.Namespace, base: dict[str, Any], configs: list[tuple[str, dict[str, Any]]]) -> tuple[list, list]:
+    """Every run of the probe on a pool of args.jobs processes; each finished run is written to args.out at once."""
+    pool = multiprocessing.get_context("spawn").Pool(args.jobs)
+    sac_seeds = args.seeds if args.sac_seeds is None else args.sac_seeds
+    sac_normals = ([pool.apply_async(sac_normal_phase, ((seed, args.normal_steps, args.cache),)) for seed in sac_seeds]
+                   if args.sac_transfer else [])
+    normals = pool.map(normal_phase, [(base, seed, args.normal_steps, args.cache) for seed in args.seeds], chunksize=1)
+    jobs = [(name, changes, normal["seed"], fault, normal["path"], args.fault_steps, args.repair_steps, args.eval_every)
+            for normal in normals for fault in args.faults for name, changes in configs]
+    fresh_jobs = [(seed, fault, args.fault_steps, args.eval_every) for seed in args.seeds for fault in args.faults]
+    sac_jobs = [(seed, fault, args.fault_steps, args.eval_every) for seed in sac_seeds for fault in args.faults]
+    pending = [pool.apply_async(fault_phase, (job,)) for job in jobs]
+    pending += [pool.apply_async(fresh_sac, (job,)) for job in sac_jobs] if args.sac else []
+    pending += [pool.apply_async(fresh_flow, ((base, *job),)) for job in fresh_jobs] if args.fresh else []
+    for normal in (result.get() for result in sac_normals):
+        pending += [pool.apply_async(sac_fault_phase, ((normal["seed"], fault, normal["path"], args.fault_steps,
+                                                        args.eval_every),)) for fault in args.faults]
+    runs = []
+    for result in pending:  # each finished run is written at once: a stopped sweep keeps what it did
+        runs.append(result.get())
+        if args.out:
+            Path(args.out).write_text(json.dumps({"normals": normals, "runs": runs}, indent=1))
+    pool.close()
+    return normals, runs
+
+
+def print_tables(runs: list[dict[str, Any]], base: dict[str, Any], configs: list[tuple[str, dict[str, Any]]],
+                 zero_torque: dict[str, float], args: argparse.Namespace) -> None:
+    """Per fault: every config's and reference's final return, recovery, detections; paired differences."""
+    changes = {name: {k: v for k, v in values.items() if k != "seed" and base.get(k) != v} for name, values in configs}
+    present = {run["name"] for run in runs}
+    references = [name for name in ("fresh SAC", "transferred SAC", "fresh WINFlowNets") if name in present]
+    for fault in args.faults:
+        fault_runs = [run for run in runs if run["fault"] == fault]
+        # Recovery (benchmark.metrics): within 10 % of the fresh SAC level's margin over zero torque on
+        # these evaluation episodes, and staying there for 2 evaluations.
+        fresh = [final(run) for run in fault_runs if run["name"] == "fresh SAC"]
+        threshold = (metrics.recovery_threshold(statistics.fmean(fresh), zero_torque[fault]) if fresh else None)
+        print(f"{fault}:" + (f" fresh SAC level {statistics.fmean(fresh):.2f}, recovery threshold {threshold:.2f}"
+                             if fresh else ""))
+        for name in [name for name, _ in configs] + references:
+            mine = [run for run in fault_runs if run["name"] == name]
+            finals = [final(run) for run in mine]
+            line = f"  {name:20s} final {statistics.fmean(finals):7.2f} +- {statistics.pstdev(finals):.2f}"
+            if not name.startswith("fresh"):  # a fresh learner has no switch: its curve starts at its first evaluation
+                line += f" | at the switch {statistics.fmean(run['curve'][0][1] for run in mine):6.2f}"
+            if threshold is not None:
+                recovered = [metrics.steps_to_recover([step for step, _ in run["curve"]], [m for _, m in run["curve"]],
+                                                      threshold, window=2) for run in mine]
+                line += f" | recovered after {recovered}"
+            if name not in references:
+                delays = [next((d["after_switch"] for d in run["detections"] if d["after_switch"] <= run["repair_step"]), None)
+                          for run in mine]
+                reverts = [next((d["after_repair"] for d in run["detections"] if d["after_repair"] > 0), None) for run in mine]
+                extra = [max(0, sum(1 for d in run["detections"] if d["after_switch"] <= run["repair_step"]) - 1) for run in mine]
+                line += (f" | sampled {statistics.fmean(run['sampled_final'] for run in mine):6.2f} | detected after "
+                         f"{delays} | extra detections {extra}")
+                if args.repair_steps:
+                    line += f" | repair detected after {reverts}"
+                line += f" | {changes[name]}"
+            print(line)
+        for name in [name for name, _ in configs[1:]] + references:
+            difference = paired_difference(fault_runs, name, configs[0][0])
+            if difference is not None:
+                mean, low, high, count = difference
+                print(f"  {name} - {configs[0][0]}: {mean:+.2f} [{low:+.2f}, {high:+.2f}] over {count} seeds")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,143 @@
+"""The fault detector: CUSUM tests on recorded G-error series and on synthetic ones, and the FaultMonitor."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from winflow_ros.flownets.adaptation import FaultMonitor
+from winflow_ros.flownets.detector import ChangeDetector, DetectorSettings
+from winflow_ros.flownets.networks import RetrievalNetwork
+
+SERIES = json.loads((Path(__file__).parent / "data" / "g_error_series.json").read_text())["series"]
+
+
+def _run(detector: ChangeDetector, rows: list) -> list:
+    found = []
+    for env_step, fault, error in rows:
+        detection = detector.update(error, env_step)
+        if detection is not None:
+            found.append((detection, fault))
+    return found
+
+
+@pytest.mark.parametrize("seed", sorted(SERIES))
+def test_recorded_series_quiet_while_learning_and_detects_the_first_fault_within_1000_steps(seed):
+    rows = SERIES[seed]["rows"]
+    switch = next(step for step, fault, _ in rows if fault != "none") - 50  # the episode before the first faulty one
+    found = _run(ChangeDetector(DetectorSettings(), "up"), rows)
+    assert [d for d, _ in found if d.env_step <= switch] == []  # 13k steps of normal learning, no alarm
+    first = next(d for d, _ in found if d.env_step > switch)
+    assert first.direction == "up" and first.env_step - switch <= 1000
+    assert first.change_step >= switch - 500  # Page's change point lies near the switch, not in the far past
+
+
+def test_recorded_actuator_damage_is_detected_within_250_steps():
+    rows = SERIES["seed0"]["rows"]
+    found = _run(ChangeDetector(DetectorSettings(), "up"), rows)
+    damage = [d for d, fault in found if fault == "actuator_damage"]
+    assert damage and damage[0].env_step - 15_000 <= 250
+
+
+@pytest.mark.parametrize("direction", ["up", "down"])  # the monitor's change test and its revert test
+def test_stationary_heavy_tailed_signal_gives_no_alarm_in_5_times_100k_steps(direction):
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        detector = ChangeDetector(DetectorSettings(), direction)
+        values = np.exp(rng.standard_t(df=5, size=2_000) * 0.7 - 5.0)  # 2000 episodes = 100k env steps
+        assert [detector.update(float(value), 50 * (index + 1)) for index, value in enumerate(values)] == [None] * 2_000
+
+
+def test_a_step_is_detected_once_then_the_detector_rearms_and_finds_the_way_back():
+    rng = np.random.default_rng(0)
+    detector = ChangeDetector(DetectorSettings(), "both")
+    levels = [-5.0] * 100 + [-3.0] * 100 + [-5.0] * 100
+    found = [detector.update(math.exp(level + 0.5 * rng.standard_normal()), 50 * (i + 1)) for i, level in enumerate(levels)]
+    detections = [d for d in found if d is not None]
+    assert [d.direction for d in detections] == ["up", "down"]
+    assert 100 * 50 < detections[0].env_step <= 110 * 50 and 200 * 50 < detections[1].env_step <= 210 * 50
+    assert detections[0].baseline == pytest.approx(math.exp(-5.0), rel=0.3)
+
+
+def test_one_sided_detectors_ignore_the_other_direction():
+    rng = np.random.default_rng(1)
+    falling = [math.exp((-3.0 if i < 60 else -6.0) + 0.3 * rng.standard_normal()) for i in range(200)]
+    assert [ChangeDetector(DetectorSettings(), "up").update(v, 50 * (i + 1)) for i, v in enumerate(falling)] == [None] * 200
+    down = ChangeDetector(DetectorSettings(), "down")
+    assert [d.direction for i, v in enumerate(falling) if (d := down.update(v, 50 * (i + 1)))] == ["down"]
+
+
+def test_bad_input_is_refused_and_changes_nothing():
+    detector = ChangeDetector()
+    detector.update(0.01, 50)
+    before = detector.state_dict()
+    for bad in (float("nan"), -1.0, float("inf"), "0.1", True):
+        with pytest.raises(ValueError):
+            detector.update(bad, 100)
+    with pytest.raises(ValueError, match="went back"):
+        detector.update(0.01, 10)
+    assert detector.state_dict() == before
+    with pytest.raises(ValueError):
+        ChangeDetector(DetectorSettings(), "sideways")
+    for bad_settings in ({"threshold": 0}, {"drift": 3.5}, {"window": 2}, {"gap": -1}):
+        with pytest.raises(ValueError):
+            DetectorSettings(**bad_settings)
+
+
+def test_state_dict_round_trip_continues_identically():
+    rows = SERIES["seed1"]["rows"]
+    straight = ChangeDetector(DetectorSettings(), "up")
+    first = _run(straight, rows[:150])
+    resumed = ChangeDetector(DetectorSettings(), "up")
+    resumed.load_state_dict(json.loads(json.dumps(straight.state_dict())))
+    assert [d for d, _ in _run(straight, rows[150:])] == [d for d, _ in _run(resumed, rows[150:])]
+    assert first == [] or all(d.env_step <= rows[149][0] for d, _ in first)
+
+
+def _transitions(retrieval: RetrievalNetwork, rng: np.random.Generator, noise: float) -> tuple[torch.Tensor, ...]:
+    """50 transitions whose parent is G's own prediction plus noise: G's error is about noise**2."""
+    next_obs = torch.from_numpy(rng.standard_normal((50, 10)).astype(np.float32))
+    action = torch.from_numpy(rng.uniform(-1, 1, (50, 2)).astype(np.float32))
+    with torch.no_grad():
+        parent = retrieval(next_obs, action) + noise * torch.from_numpy(rng.standard_normal((50, 10)).astype(np.float32))
+    return parent, action, next_obs
+
+
+def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    retrieval = RetrievalNetwork(10, 2, 16, 2)
+    monitor = FaultMonitor(DetectorSettings())
+    records, step = [], 0
+    for noise, episodes in ((0.05, 60), (0.3, 60), (0.05, 60)):  # intact, broken, repaired
+        for _ in range(episodes):
+            step += 50
+            record = monitor.observe_episode(retrieval, *_transitions(retrieval, rng, noise), step, react_for=2_000)
+            if record is not None:
+                records.append(record)
+    assert [record["kind"] for record in records] == ["change", "revert"]
+    assert 3_000 < records[0]["env_step"] <= 3_500 and 6_000 < records[1]["env_step"] <= 6_500
+    assert monitor.detections == records and monitor.reference is None
+
+    class Config:
+        reaction, target_update_rate, retrieval_updates_per_episode = True, 0.005, 10
+        adapt_recent_fraction, adapt_target_rate, adapt_retrieval_updates = 0.5, 0.02, 40
+        adapt_retrieval_recent_fraction, adapt_replace_stale_edges = 1.0, True
+        flow_updates_per_episode, adapt_flow_updates_per_episode = 50, 100
+
+    during = monitor.plan(Config, records[1]["env_step"] + 100, buffer_size=10_000)
+    assert during.recent_window == records[1]["env_step"] + 100 - records[1]["change_step"]
+    assert (during.recent_fraction, during.target_update_rate, during.retrieval_updates) == (0.5, 0.02, 40)
+    assert (during.retrieval_recent_fraction, during.replace_stale_edges, during.flow_updates) == (1.0, True, 100)
+    after = monitor.plan(Config, records[1]["env_step"] + 2_000, buffer_size=10_000)
+    # After the reaction only G keeps its share of transitions since the change, at the usual update count.
+    assert (after.recent_window, after.recent_fraction, after.retrieval_recent_fraction) == (
+        records[1]["env_step"] + 2_000 - records[1]["change_step"], 0.0, 1.0)
+    assert (after.target_update_rate, after.retrieval_updates, after.replace_stale_edges, after.flow_updates) == (
+        0.005, 10, False, 50)
+    Config.reaction = False
+    assert monitor.plan(Config, records[1]["env_step"] + 100, buffer_size=10_000).recent_window == 0
