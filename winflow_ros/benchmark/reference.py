@@ -6,10 +6,11 @@ A damaged arm can never reach its intact level again, so recovery is measured ag
 """
 from __future__ import annotations
 
-# Mean over seeds of fresh SAC's final return (mean of its last 3 evaluations on the benchmark's 10
-# evaluation episodes) after FRESH_STEPS env steps under the fault.
-FRESH_STEPS = 15_000
-FRESH_LEARNER_LEVELS: dict[str, float] = {}
+# Mean over seeds 0 and 1 of fresh SAC's final return (mean of its last 3 evaluations on the benchmark's
+# 10 evaluation episodes) after FRESH_STEPS env steps under the fault: bench/bench_adaptation.py --sac
+# (docs/results/adaptation/runs.json). Per seed: actuator damage -7.18, -7.15; reduced ROM -5.96, -5.18.
+FRESH_STEPS = 10_000
+FRESH_LEARNER_LEVELS: dict[str, float] = {"actuator_damage": -7.16, "reduced_rom": -5.57}
 
 
 def fresh_learner_level(fault: str) -> float | None:
