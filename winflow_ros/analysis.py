@@ -355,9 +355,6 @@ def evaluation_rounds(evaluation: list[Episode]) -> list[Episode]:
             for members in sorted(rounds.values(), key=lambda members: members[-1].time)]
 
 
-def _moving_average(values: np.ndarray, window: int) -> np.ndarray:
-    return np.convolve(values, np.ones(window) / window, mode="valid")
-
 
 def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episodes: int = 20,
               reference_levels: dict[str, float] | None = None) -> Summary:
@@ -452,7 +449,7 @@ def plot(run: RunLog, summary: Summary, path: Path) -> None:
     axes.plot(steps, returns, ".", color="#7f7f7f", ms=3, alpha=0.6, label="training episode return (sampled)")
     window = summary.training_window
     if len(returns) >= window:
-        axes.plot(steps[window - 1:], _moving_average(returns, window), color="#1f4e9c", lw=1.8,
+        axes.plot(steps[window - 1:], metrics.moving_average(returns, window), color="#1f4e9c", lw=1.8,
                   label=f"training moving average ({window} episodes)")
     evaluation, rounds = run.evaluation_episodes, evaluation_rounds(run.evaluation_episodes)
     if rounds:

@@ -106,7 +106,7 @@ def sample_efficiency(
         return None
     mu = final_performance(mean_array).mean if final_mean is None else final_mean
     half_width = settings.band(mu)
-    window_means = np.convolve(mean_array, np.ones(window) / window, mode="valid")
+    window_means = moving_average(mean_array, window)
     inside = np.abs(window_means - mu) <= half_width + 1e-12
     if not inside[-1]:
         return None
@@ -141,6 +141,11 @@ def seed_band(curves: Sequence[Sequence[float]]) -> SeedBand:
     resampled_means = array[picks].mean(axis=1)                      # (resamples, points)
     lower, upper = np.percentile(resampled_means, [2.5, 97.5], axis=0)
     return SeedBand(mean=mean, lower=lower, upper=upper, n_seeds=n)
+
+
+def moving_average(values: np.ndarray, window: int) -> np.ndarray:
+    """Means of every `window` consecutive values (len(values) - window + 1 of them)."""
+    return np.convolve(values, np.ones(window) / window, mode="valid")
 
 
 def _finite_array(values: Sequence[float], name: str) -> np.ndarray:
@@ -195,7 +200,7 @@ def steps_to_recover(steps: Sequence[int], values: Sequence[float], threshold: f
         raise ValueError(f"recovery window must be an integer >= 1, got {window!r}")
     if value_array.size < window:
         return None
-    window_means = np.convolve(value_array, np.ones(window) / window, mode="valid")
+    window_means = moving_average(value_array, window)
     below = np.flatnonzero(window_means < threshold - 1e-12)
     if below.size and below[-1] == window_means.size - 1:
         return None

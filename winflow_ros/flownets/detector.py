@@ -93,7 +93,6 @@ class ChangeDetector:
         self._up_start = 0
         self._down_start = 0
         self._last_step = 0
-        self.episodes = 0
 
     @property
     def armed(self) -> bool:
@@ -124,7 +123,6 @@ class ChangeDetector:
         settings = self.settings
         value = math.log(signal + _LOG_FLOOR)
         previous_step, self._last_step = self._last_step, env_step
-        self.episodes += 1
         if not self.armed:
             self._history.append(value)
             return None
@@ -150,7 +148,7 @@ class ChangeDetector:
     def state_dict(self) -> dict[str, Any]:
         return {
             "history": list(self._history), "up": self._up, "down": self._down, "up_start": self._up_start,
-            "down_start": self._down_start, "last_step": self._last_step, "episodes": self.episodes,
+            "down_start": self._down_start, "last_step": self._last_step,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -158,4 +156,4 @@ class ChangeDetector:
         self._history.extend(float(value) for value in state["history"])
         self._up, self._down = float(state["up"]), float(state["down"])
         self._up_start, self._down_start = int(state["up_start"]), int(state["down_start"])
-        self._last_step, self.episodes = int(state["last_step"]), int(state["episodes"])
+        self._last_step = int(state["last_step"])
