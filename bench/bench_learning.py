@@ -282,6 +282,7 @@ def paired_difference(runs: list[dict], first: str, second: str,
 
 
 def bench_compare(args: argparse.Namespace) -> None:
+    base = default_config().to_dict()  # read once: the file may change while the runs train
     configs = [parse_config(spec) for spec in (args.config or ["default:"])]
     jobs = [(name, config.to_dict(), seed, args.steps, args.eval_every) for name, config in configs for seed in args.seeds]
     print(f"learning comparison: {args.steps} env steps, seeds {args.seeds}, evaluation every {args.eval_every} steps "
@@ -293,7 +294,6 @@ def bench_compare(args: argparse.Namespace) -> None:
             runs = pool.map(learning_run, jobs, chunksize=1)  # one run per task: no idle worker at the end
     else:
         runs = [learning_run(job) for job in jobs]
-    base = default_config().to_dict()
     print(f"{'config':24s} {'final (mean last 3 evals)':>28s} {'sampled (last 20)':>18s} {'mean over curve':>16s} "
           f"{'s/run':>7s}  changes")
     for name, config in configs:

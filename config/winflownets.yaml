@@ -25,13 +25,16 @@ flow_actions: 4                 # K: uniform actions per state in the flow-match
 outflow_actions: 32             # exp_return: uniform child actions per state in the outflow
 outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)
 outflow_local_width: 0.2        # exp_return: half-width of the box around a_{t+1} they are drawn in
+outflow_refine_actions: 0       # exp_return: child actions in the box around the best child found (a local search for the max)
 
 # networks (ReLU MLPs)
 flow_hidden: 128
 flow_layers: 2
+flow_heads: 1                   # exp_return: members of F; the flow is their minimum (2: clipped double estimates)
+flow_layer_norm: false          # LayerNorm before every ReLU of F
 retrieval_hidden: 128
 retrieval_layers: 3
-matmul_precision: bf16          # float32 matrix products: bf16 (bfloat16 factors, float32 sums; faster with AMX) | ieee
+matmul_precision: auto          # float32 matrix products: auto (bf16 where the CPU has native bf16, else ieee) | bf16 | ieee
 
 # optimisation (Adam)
 flow_lr: 0.001
@@ -41,6 +44,7 @@ flow_batch: transitions         # transitions (uniform single steps) | episodes 
 flow_batch_size: 256            # transitions per flow update (flow_batch: transitions)
 flow_batch_episodes: 4          # trajectories per flow update (flow_batch: episodes)
 flow_updates_per_episode: 50
+flow_nstep: 1                   # exp_return: outflow of s' from n - 1 stored steps of its episode, then F's soft value
 retrieval_batch_size: 256
 retrieval_updates_per_episode: 10
 

@@ -25,9 +25,12 @@ flow_actions: 32                # K (exp_dense: uniform actions of inflow and ou
 outflow_actions: 8              # (exp_return only)
 outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)
 outflow_local_width: 0.2        # exp_return: half-width of the box around a_{t+1} they are drawn in
+outflow_refine_actions: 0
 
 flow_hidden: 128
 flow_layers: 2
+flow_heads: 1
+flow_layer_norm: false
 retrieval_hidden: 128
 retrieval_layers: 3
 matmul_precision: ieee          # full float32 (the preset reproduces the earlier runs bitwise)
@@ -39,6 +42,7 @@ flow_batch: episodes            # whole trajectories, as CFlowNets samples them
 flow_batch_size: 256            # (flow_batch: transitions only)
 flow_batch_episodes: 4
 flow_updates_per_episode: 4
+flow_nstep: 1
 retrieval_batch_size: 256
 retrieval_updates_per_episode: 10
 

@@ -331,3 +331,33 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
     assert loaded.detections == agent.detections
     assert loaded.monitor.state_dict()["change"] == agent.monitor.state_dict()["change"]
     assert loaded.monitor.reference is not None
+
+
+def test_auto_precision_is_bf16_only_where_the_cpu_has_native_bf16(tmp_path):
+    from winflow_ros.flownets.networks import cpu_flags, resolve_precision
+
+    assert resolve_precision("auto", frozenset({"avx2", "avx512f", "avx512_bf16"})) == "bf16"
+    assert resolve_precision("auto", frozenset({"avx2", "amx_bf16"})) == "bf16"
+    assert resolve_precision("auto", frozenset({"avx2", "avx512f"})) == "ieee"  # emulated bf16 costs twice float32
+    assert resolve_precision("ieee", frozenset({"amx_bf16"})) == "ieee" and resolve_precision("bf16", frozenset()) == "bf16"
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu sse avx512_bf16\n\nprocessor\t: 1\nflags\t\t: fpu\n")
+    assert cpu_flags(str(cpuinfo)) == {"fpu", "sse", "avx512_bf16"}
+    assert cpu_flags(str(tmp_path / "missing")) == frozenset()
+    agent = WINFlowNetsAgent(small(), 10, 2)
+    assert agent.config.matmul_precision == "auto" and agent.precision in ("bf16", "ieee")
+
+
+def test_ensemble_nstep_layer_norm_agent_trains_and_resumes_exactly(tmp_path):
+    config = small(seed=2, warmup_steps=50, flow_heads=2, flow_nstep=3, flow_layer_norm=True)
+    agent, env = WINFlowNetsAgent(config, 10, 2), make_env(seed=1)
+    for episode in range(3):
+        run_episode(env, agent, seed=episode)
+    assert agent.flow_updates > 0 and len(agent.flow.flows) == 2
+    agent.save(tmp_path / "agent.ckpt")
+    resumed = WINFlowNetsAgent.load(tmp_path / "agent.ckpt")
+    run_episode(make_env(seed=1), agent, seed=9)
+    run_episode(make_env(seed=1), resumed, seed=9)
+    assert same(parameters(agent.flow), parameters(resumed.flow))
+    with pytest.raises(ValueError, match="flow_heads > 1 and flow_nstep > 1 need flow_reward"):
+        small(flow_reward="exp_dense", flow_heads=2)

@@ -151,3 +151,31 @@ def test_recent_share_of_a_batch_comes_from_the_newest_transitions_only():
     # Without a recent share the draws are exactly the uniform sampler's.
     first, second = np.random.default_rng(7), np.random.default_rng(7)
     assert np.array_equal(buffer.sample_transitions(64, first)[0], buffer.sample_transitions(64, second, recent=60)[0])
+
+
+def test_nstep_continuation_stays_in_its_episode_and_stops_at_its_end_or_the_write_head():
+    buffer = EpisodeReplayBuffer(12, state_dim=3, action_dim=1)
+    for episode, length in enumerate([5, 4]):
+        for step in range(length):
+            obs = np.array([episode, step, 0.0], np.float32)
+            buffer.add(obs, np.array([step / 10.0], np.float32), 10.0 * episode + step, obs + 1.0, 0.0, step == length - 1)
+        buffer.close_episode()
+    for step in range(2):  # an open episode: slots 9 and 10
+        obs = np.array([2, step, 0.0], np.float32)
+        buffer.add(obs, np.array([step / 10.0], np.float32), 20.0 + step, obs + 1.0, 0.0, False)
+    batch = buffer.sample_steps(500, np.random.default_rng(0), nstep=3)
+    episode, position = batch.obs[:, 0, 0].astype(int), batch.obs[:, 0, 1].astype(int)
+    stored = {0: 5, 1: 4, 2: 2}  # transitions of each episode in the buffer
+    for row in range(500):
+        e, t = episode[row], position[row]
+        more = min(2, stored[e] - 1 - t)  # further stored steps of the same episode, at most n - 1
+        assert batch.future_steps[row, 0] == more
+        assert np.array_equal(batch.future_reward[row, 0, :more], 10.0 * e + t + 1 + np.arange(more))
+        assert np.all(batch.future_reward[row, 0, more:] == 0.0)
+        assert np.array_equal(batch.bootstrap_obs[row, 0], [e + 1, t + more + 1, 1.0])  # next_obs of the last step taken
+        goes_on = t + more + 1 < stored[e]
+        assert batch.bootstrap_has_next[row, 0] == goes_on
+        assert batch.bootstrap_action[row, 0, 0] == pytest.approx((t + more + 1) / 10.0 if goes_on else 0.0)
+        assert batch.bootstrap_terminal[row, 0] == (e < 2 and t + more + 1 == stored[e])
+    assert set(episode.tolist()) == {0, 1, 2}
+    assert buffer.sample_steps(8, np.random.default_rng(0)).future_reward is None  # one step: no continuation

@@ -249,3 +249,92 @@ def test_local_soft_value_is_an_unbiased_estimate_of_the_uniform_integral():
                                0.2, generator)
     expected = (torch.logsumexp(beta * flow(states[:5].unsqueeze(2), uniform[:5]), -1) - math.log(8)) / beta
     torch.testing.assert_close(no_next, expected)
+
+
+def _soft_batch(seed: int, size: int = 3) -> FlowBatch:
+    rng = np.random.default_rng(seed)
+
+    def tensor(*shape, low=-1.0, high=1.0):
+        return torch.tensor(rng.uniform(low, high, shape), dtype=torch.float32)
+
+    return FlowBatch(tensor(size, 1, 2), tensor(size, 1, 1), tensor(size, 1, 2), tensor(size, 1, 1),
+                     tensor(size, 1, low=-1.0, high=0.0), tensor(size, 1, low=0.0, high=1.0),
+                     torch.zeros(size, 1, dtype=torch.bool), torch.ones(size, 1, dtype=torch.bool))
+
+
+def test_ensemble_loss_is_each_members_loss_towards_the_ensembles_minimum():
+    from winflow_ros.flownets.networks import FlowEnsemble
+
+    torch.manual_seed(0)
+    flow, target = FlowEnsemble(2, 1, 4, 1, count=2), FlowEnsemble(2, 1, 4, 1, count=2)
+    _, retrieval = _tiny_networks()
+    state, action = torch.randn(5, 2), torch.rand(5, 1)
+    assert torch.equal(flow(state, action), torch.minimum(flow.flows[0](state, action), flow.flows[1](state, action)))
+    batch, settings = _soft_batch(2), SoftFlowSettings(4.0, 0.9, 0.5, 3, 4)
+    loss = soft_flow_matching_loss(flow, target, retrieval, batch, settings, torch.Generator().manual_seed(1))
+    members = [soft_flow_matching_loss(member, target, retrieval, batch, settings, torch.Generator().manual_seed(1))
+               for member in flow.flows]
+    assert loss.item() == pytest.approx(sum(m.item() for m in members), rel=1e-6)
+    assert members[0].item() != pytest.approx(members[1].item())
+
+
+def test_nstep_outflow_is_the_discounted_stored_rewards_plus_the_bootstrapped_soft_value():
+    """Observed inflow (no G) by hand: (f(s, a) - r - gamma (sum_j gamma^j r_j + gamma^m V(s_boot)))^2."""
+    flow, retrieval = _tiny_networks()
+    target = FlowNetwork(2, 1, hidden=4, layers=1)
+    base, size, beta, gamma, children = _soft_batch(3), 3, 4.0, 0.9, 4
+    rng = np.random.default_rng(4)
+    future = torch.tensor(rng.uniform(-1, 0, (size, 1, 2)), dtype=torch.float32)
+    steps = torch.tensor([[0], [1], [2]])
+    future = future * (torch.arange(2) < steps.unsqueeze(-1))  # zeros past m, as the buffer gives them
+    boot_obs = torch.tensor(rng.normal(size=(size, 1, 2)), dtype=torch.float32)
+    boot_action = torch.tensor(rng.uniform(-1, 1, (size, 1, 1)), dtype=torch.float32)
+    has_next = torch.tensor([[True], [False], [True]])
+    batch = FlowBatch(**{**base.__dict__, "future_reward": future, "future_steps": steps, "bootstrap_obs": boot_obs,
+                         "bootstrap_action": boot_action, "bootstrap_has_next": has_next,
+                         "bootstrap_terminal": ~has_next})
+    settings = SoftFlowSettings(beta, gamma, 0.5, 3, children, "observed")
+    generator = torch.Generator().manual_seed(7)
+    replay = torch.Generator().set_state(generator.get_state())
+    loss = soft_flow_matching_loss(flow, target, retrieval, batch, settings, generator)
+    torch.rand((size, 1, 3, 1), generator=replay)  # the parents' draw (unused without G's edges)
+    child_u = torch.rand((size, 1, children, 1), generator=replay) * 2.0 - 1.0
+
+    def f(network, state, act) -> float:
+        return float(network(state.reshape(1, 2), act.reshape(1, 1)))
+
+    total = 0.0
+    with torch.no_grad():
+        for b in range(size):
+            edges = [math.exp(beta * f(target, boot_obs[b, 0], child_u[b, 0, k])) for k in range(children)]
+            if has_next[b, 0]:
+                edges.append(math.exp(beta * f(target, boot_obs[b, 0], boot_action[b, 0])))
+            value = math.log(sum(edges) / len(edges)) / beta
+            m = int(steps[b, 0])
+            continuation = sum(gamma**j * float(future[b, 0, j]) for j in range(m)) + gamma**m * value
+            edge = f(flow, base.obs[b, 0], base.action[b, 0]) - float(base.reward[b, 0])
+            total += (edge - gamma * continuation) ** 2
+    assert loss.item() == pytest.approx(total / size, rel=1e-4)
+
+
+def test_refined_child_actions_lie_in_the_box_around_the_best_child():
+    from winflow_ros.flownets.losses import refined_child_values
+
+    seen = []
+
+    class Recorder(torch.nn.Module):
+        def forward(self, state, action):
+            seen.append(action)
+            return action.sum(-1) + 0.0 * state.sum(-1)
+
+    actions = torch.tensor([[[[0.9], [-0.5], [0.1]]], [[[0.0], [0.95], [-1.0]]]])   # (B=2, L=1, 3, A=1)
+    scaled = torch.tensor([[[0.1, 3.0, 2.0]], [[-math.inf, 1.0, 5.0]]])             # best: -0.5 and -1.0
+    values = refined_child_values(Recorder(), torch.zeros(2, 1, 2), actions, scaled, 50, 0.2,
+                                  torch.Generator().manual_seed(0))
+    refined = seen[0]
+    assert values.shape == (2, 1, 50) and refined.shape == (2, 1, 50, 1)
+    assert torch.all((refined[0] >= -0.7) & (refined[0] <= -0.3))
+    assert torch.all((refined[1] >= -1.0) & (refined[1] <= -0.8))   # clipped to the action box
+    with pytest.raises(ValueError, match="exclude each other"):
+        from winflow_ros.flownets import WINFlowNetsConfig
+        WINFlowNetsConfig(outflow_refine_actions=4, outflow_local_actions=4)

@@ -37,7 +37,7 @@ from winflow_ros.flownets.config import RUNTIME_FIELDS, VARIANT_TABLE, WINFlowNe
 from winflow_ros.flownets.losses import (
     FlowBatch, SoftFlowSettings, flow_matching_loss, flow_reward, retrieval_loss, soft_flow_matching_loss,
 )
-from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork, matmul_precision
+from winflow_ros.flownets.networks import FlowEnsemble, FlowNetwork, RetrievalNetwork, flow_network, matmul_precision, resolve_precision
 from winflow_common.validation import finite_vector
 
 PHASES = ("pretrain", "warmup", "dual")
@@ -64,7 +64,7 @@ def log_flow_scale(config: WINFlowNetsConfig) -> float:
 
 
 def select_action(
-    flow: FlowNetwork,
+    flow: FlowNetwork | FlowEnsemble,
     obs: np.ndarray,
     action_dim: int,
     candidates: int,
@@ -112,12 +112,12 @@ class FlowActor:
         flow = copy.deepcopy(agent.flow)
         flow.requires_grad_(False)
         self._flow, self._uniform, self._scale = flow, agent.acts_uniformly, agent.sampling_scale
-        self._precision = agent.config.matmul_precision
+        self._precision = agent.precision
 
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
         """As WINFlowNetsAgent.act, with the network of the last sync_from."""
         flow, uniform, scale = self._flow, self._uniform, self._scale
-        state = finite_vector("obs", obs, flow.state_in.in_features, np.float32)
+        state = finite_vector("obs", obs, flow.state_dim, np.float32)
         return select_action(
             flow, state, self._action_dim, self._candidates, scale, uniform, deterministic, self._generator,
             self._precision,
@@ -134,12 +134,15 @@ class WINFlowNetsAgent:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{label} must be a positive int, got {value!r}")
         self._config = config
+        # The matrix-product precision this process runs ("auto" resolved from the CPU's flags).
+        self.precision = resolve_precision(config.matmul_precision)
         self.state_dim = state_dim
         self.action_dim = action_dim
         init_seed, act_seed, eval_seed, replay_seed = np.random.SeedSequence(config.seed).spawn(4)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(_torch_seed(init_seed))
-            self.flow = FlowNetwork(state_dim, action_dim, config.flow_hidden, config.flow_layers)
+            self.flow = flow_network(state_dim, action_dim, config.flow_hidden, config.flow_layers, config.flow_heads,
+                                     config.flow_layer_norm)
             self.retrieval = RetrievalNetwork(state_dim, action_dim, config.retrieval_hidden, config.retrieval_layers)
         # exp_return's outflow side: a Polyak-averaged copy of F, never trained by gradient.
         self.target_flow = copy.deepcopy(self.flow).requires_grad_(False)
@@ -249,7 +252,7 @@ class WINFlowNetsAgent:
         config = self.config
         return select_action(
             self.flow, state, self.action_dim, config.candidate_actions, self.sampling_scale,
-            self.acts_uniformly, deterministic, generator, config.matmul_precision,
+            self.acts_uniformly, deterministic, generator, self.precision,
         )
 
     @property
@@ -355,7 +358,7 @@ class WINFlowNetsAgent:
         """Feed the episode just closed (not yet trained on) to the fault monitor; its detection, if any."""
         obs, action, next_obs = self._flow_buffer.last_transitions(episode_length)
         config = self.config
-        with matmul_precision(config.matmul_precision):
+        with matmul_precision(self.precision):
             return self.monitor.observe_episode(
                 self.retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs),
                 self.env_steps, config.adapt_steps if config.reaction else 0,
@@ -375,7 +378,7 @@ class WINFlowNetsAgent:
         shared = plan is not None and self._retrieval_buffer is self._flow_buffer
         recent, recent_count = (plan.recent_window, round(plan.retrieval_recent_fraction * size)) if shared else (0, 0)
         total = 0.0
-        with matmul_precision(self.config.matmul_precision):
+        with matmul_precision(self.precision):
             for _ in range(updates):
                 obs, action, next_obs = self._retrieval_buffer.sample_transitions(
                     size, self._replay_rng, recent, recent_count
@@ -397,7 +400,8 @@ class WINFlowNetsAgent:
         else:
             recent_count = round(plan.recent_fraction * config.flow_batch_size) if plan.recent_window else 0
             batch = self._flow_buffer.sample_steps(
-                config.flow_batch_size, self._replay_rng, plan.recent_window, recent_count
+                config.flow_batch_size, self._replay_rng, plan.recent_window, recent_count,
+                config.flow_nstep if config.flow_reward == "exp_return" else 1,
             )
         return FlowBatch.from_numpy(batch)
 
@@ -425,7 +429,7 @@ class WINFlowNetsAgent:
         polyak = self.config.flow_reward == "exp_return"
         rate = plan.target_update_rate
         total = 0.0
-        with matmul_precision(self.config.matmul_precision):
+        with matmul_precision(self.precision):
             for _ in range(updates):
                 loss = self._flow_loss(self._sample_flow_batch(plan), plan)
                 self.flow_optimizer.zero_grad(set_to_none=True)

@@ -9,6 +9,7 @@ about 109 MB for 1M Reacher transitions.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +31,13 @@ class TrajectoryBatch:
     terminal: np.ndarray     # (B, L) bool: s_{t+1} is the episode's last state
     mask: np.ndarray         # (B, L) bool: a real step, not padding
     stale: np.ndarray        # (B, L) bool: older than the recent window asked for (all False without one)
+    # n-step outflow (sample_steps with nstep > 1; None otherwise): the stored continuation of s_{t+1}.
+    future_reward: np.ndarray | None = None    # (B, L, n-1) r_{t+1} .. r_{t+n-1}, 0 past the episode's end
+    future_steps: np.ndarray | None = None     # (B, L) int: how many of them are real (m)
+    bootstrap_obs: np.ndarray | None = None    # (B, L, S) s_{t+1+m}, whose soft value ends the n-step sum
+    bootstrap_action: np.ndarray | None = None  # (B, L, A) a_{t+1+m} (zeros where the episode stops there)
+    bootstrap_has_next: np.ndarray | None = None  # (B, L) bool: the episode goes on after s_{t+1+m}
+    bootstrap_terminal: np.ndarray | None = None  # (B, L) bool: s_{t+1+m} is the episode's last state
 
 
 class EpisodeReplayBuffer:
@@ -157,7 +165,7 @@ class EpisodeReplayBuffer:
         return self._gather(index, has_next, terminal=mask & ~has_next, mask=mask, recent=0)
 
     def sample_steps(
-        self, count: int, rng: np.random.Generator, recent: int = 0, recent_count: int = 0
+        self, count: int, rng: np.random.Generator, recent: int = 0, recent_count: int = 0, nstep: int = 1
     ) -> TrajectoryBatch:
         """count transitions drawn with replacement, as a batch of one-step trajectories (count, 1).
 
@@ -165,11 +173,32 @@ class EpisodeReplayBuffer:
         with a recent window, `stale` marks the drawn transitions older than it.
         next_action is the action stored after the transition when it belongs to the same episode
         (zeros at an episode end and for the newest transition of the episode in progress).
+        nstep > 1 adds the stored continuation of each s_{t+1}: up to nstep - 1 more steps of its
+        episode (fewer where the episode, or what is stored of it, ends first).
         """
         index = self._sample_index(count, rng, recent, recent_count)[:, None]
         ends = self.episode_end[index]
         has_next = ~ends & ((index + 1) % self.capacity != self._next)
-        return self._gather(index, has_next, terminal=ends, mask=np.ones_like(ends), recent=recent)
+        batch = self._gather(index, has_next, terminal=ends, mask=np.ones_like(ends), recent=recent)
+        if nstep == 1:
+            return batch
+        return dataclasses.replace(batch, **self._continuation(index, has_next, nstep - 1))
+
+    def _continuation(self, index: np.ndarray, has_next: np.ndarray, steps: int) -> dict[str, np.ndarray]:
+        """The n-step fields of TrajectoryBatch for the transitions at index: `steps` more rewards at most."""
+        future = np.zeros((*index.shape, steps), dtype=np.float32)
+        taken = np.zeros(index.shape, dtype=np.int64)
+        last, going = index.copy(), has_next.copy()
+        for step in range(steps):
+            following = (last + 1) % self.capacity
+            future[..., step] = np.where(going, self.reward[following], 0.0)
+            taken += going
+            last = np.where(going, following, last)
+            going = going & ~self.episode_end[last] & ((last + 1) % self.capacity != self._next)
+        bootstrap_action = np.where(going[..., None], self.action[(last + 1) % self.capacity], 0.0).astype(np.float32)
+        return {"future_reward": future, "future_steps": taken, "bootstrap_obs": self.next_obs[last],
+                "bootstrap_action": bootstrap_action, "bootstrap_has_next": going,
+                "bootstrap_terminal": self.episode_end[last]}
 
     def _gather(
         self, index: np.ndarray, has_next: np.ndarray, terminal: np.ndarray, mask: np.ndarray, recent: int

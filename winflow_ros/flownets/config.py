@@ -23,7 +23,7 @@ RUNTIME_FIELDS = frozenset({
     "flow_reward", "reward_temperature", "sparse_reward_min", "flow_reward_scale", "flow_eps", "flow_actions",
     "flow_batch_episodes", "flow_updates_per_episode", "retrieval_batch_size", "retrieval_updates_per_episode",
     "flow_beta", "discount", "target_update_rate", "control_cost", "flow_batch", "flow_batch_size", "inflow_edges",
-    "outflow_actions", "outflow_local_actions", "outflow_local_width",
+    "outflow_actions", "outflow_local_actions", "outflow_local_width", "outflow_refine_actions", "flow_nstep",
     "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_target_rate", "adapt_retrieval_updates",
     "adapt_retrieval_recent_fraction", "adapt_replace_stale_edges", "adapt_sampling_temperature",
     "adapt_flow_updates_per_episode",
@@ -134,14 +134,17 @@ class WINFlowNetsConfig:
     flow_actions: int = _int(4, 1, 100_000)            # K: uniform actions per state in the loss (exp_return: parents)
     outflow_actions: int = _int(32, 1, 100_000)          # exp_return: uniform child actions of the outflow
     outflow_local_actions: int = _int(0, 0, 100_000)    # exp_return: child actions near a_{t+1} (importance sampled)
-    outflow_local_width: float = _positive(0.2, 2.0)    # exp_return: half-width of the box around a_{t+1}
+    outflow_local_width: float = _positive(0.2, 2.0)    # exp_return: half-width of the local boxes (local, refine)
+    outflow_refine_actions: int = _int(0, 0, 100_000)   # exp_return: child actions near the best child found
 
     # Networks (ReLU MLPs).
     flow_hidden: int = _int(128, 1, 65_536)
     flow_layers: int = _int(2, 1, 16)
+    flow_heads: int = _int(1, 1, 16)                # exp_return: F as an ensemble whose minimum is the flow (1: one F)
+    flow_layer_norm: bool = _field(False, _Rule(bool))  # LayerNorm before every ReLU of F
     retrieval_hidden: int = _int(128, 1, 65_536)
     retrieval_layers: int = _int(3, 1, 16)
-    matmul_precision: str = _field("bf16", _Rule(str, choices=MATMUL_PRECISIONS))  # networks.matmul_precision
+    matmul_precision: str = _field("auto", _Rule(str, choices=MATMUL_PRECISIONS))  # networks.matmul_precision
 
     # Optimisation (Adam).
     flow_lr: float = _positive(1e-3, 1.0)
@@ -151,6 +154,7 @@ class WINFlowNetsConfig:
     flow_batch_size: int = _int(256, 1, 1_000_000)    # transitions per flow update (flow_batch: transitions)
     flow_batch_episodes: int = _int(4, 1, 100_000)     # trajectories per flow update (flow_batch: episodes)
     flow_updates_per_episode: int = _int(50, 0, 10_000)
+    flow_nstep: int = _int(1, 1, 50)                  # exp_return, transitions: n-step outflow over the stored episode
     retrieval_batch_size: int = _int(256, 1, 1_000_000)
     retrieval_updates_per_episode: int = _int(10, 0, 10_000)
 
@@ -179,6 +183,12 @@ class WINFlowNetsConfig:
             object.__setattr__(self, field.name, rule.check(field.name, getattr(self, field.name)))
         if self.detector_drift >= 3.0:
             raise ValueError(f"detector_drift must be below 3 (the CUSUM's z clip), got {self.detector_drift:g}")
+        if self.flow_reward != "exp_return" and (self.flow_heads > 1 or self.flow_nstep > 1):
+            raise ValueError("flow_heads > 1 and flow_nstep > 1 need flow_reward 'exp_return' (the soft flow-matching loss)")
+        if self.outflow_refine_actions and self.outflow_local_actions:
+            raise ValueError("outflow_refine_actions and outflow_local_actions exclude each other (two estimates of the soft value)")
+        if self.flow_nstep > 1 and self.flow_batch != "transitions":
+            raise ValueError("flow_nstep > 1 needs flow_batch 'transitions'")
         if self.retrieval_lr_start > self.retrieval_lr:
             raise ValueError(
                 f"retrieval_lr_start must be at most retrieval_lr ({self.retrieval_lr:g}), got {self.retrieval_lr_start:g}"

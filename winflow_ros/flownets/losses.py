@@ -37,11 +37,19 @@ class FlowBatch:
     terminal: torch.Tensor
     mask: torch.Tensor
     stale: torch.Tensor | None = None  # (B, L) bool: transitions from before a detected change of the arm
+    # n-step outflow (TrajectoryBatch's fields of the same names; None for a one-step outflow)
+    future_reward: torch.Tensor | None = None
+    future_steps: torch.Tensor | None = None
+    bootstrap_obs: torch.Tensor | None = None
+    bootstrap_action: torch.Tensor | None = None
+    bootstrap_has_next: torch.Tensor | None = None
+    bootstrap_terminal: torch.Tensor | None = None
 
     @classmethod
     def from_numpy(cls, batch: TrajectoryBatch) -> FlowBatch:
         """Tensors sharing the batch's arrays (no copy)."""
-        return cls(**{name: torch.from_numpy(getattr(batch, name)) for name in cls.__dataclass_fields__})
+        arrays = {name: getattr(batch, name) for name in cls.__dataclass_fields__}
+        return cls(**{name: None if array is None else torch.from_numpy(array) for name, array in arrays.items()})
 
 
 def flow_reward(
@@ -158,6 +166,24 @@ def local_soft_value(
     return torch.logsumexp(beta * target_flow(next_obs.unsqueeze(2), actions) + log_weights, dim=-1) / beta
 
 
+def refined_child_values(
+    target_flow: FlowNetwork, next_obs: torch.Tensor, actions: torch.Tensor, scaled_values: torch.Tensor,
+    count: int, width: float, generator: torch.Generator,
+) -> torch.Tensor:
+    """f_target at `count` actions uniform in the box of half-width `width` around the best of `actions` (B, L, count).
+
+    At a large beta the soft value is nearly the maximum of f over the actions, which a few uniform
+    child actions and the stored a_{t+1} (an older policy's choice) find only roughly: a target
+    below the current policy's value. A second, local look around the best child found is a
+    one-step search for the maximum, as the sampler's M candidates do when acting (with a clipped
+    double F the estimate stays pessimistic).
+    """
+    size, length, _, action_dim = actions.shape
+    best = torch.gather(actions, 2, scaled_values.argmax(-1)[..., None, None].expand(size, length, 1, action_dim))
+    offsets = (torch.rand((size, length, count, action_dim), generator=generator) * 2.0 - 1.0) * width
+    return target_flow(next_obs.unsqueeze(2), torch.clamp(best + offsets, -1.0, 1.0))
+
+
 @dataclass(frozen=True)
 class SoftFlowSettings:
     """The exp_return flow loss's settings: the WINFlowNetsConfig fields of the same meaning."""
@@ -171,12 +197,13 @@ class SoftFlowSettings:
     local_actions: int = 0  # outflow_local_actions
     local_width: float = 0.2  # outflow_local_width
     drop_stale_observed: bool = False  # the reaction's adapt_replace_stale_edges: G's parents only for stale steps
+    refine_actions: int = 0  # outflow_refine_actions: child actions near the best child found
 
     @classmethod
     def from_config(cls, config: Any) -> SoftFlowSettings:
         return cls(config.flow_beta, config.discount, config.control_cost, config.flow_actions,
                    config.outflow_actions, config.inflow_edges, config.outflow_local_actions,
-                   config.outflow_local_width)
+                   config.outflow_local_width, refine_actions=config.outflow_refine_actions)
 
 
 def soft_flow_matching_loss(
@@ -213,35 +240,54 @@ def soft_flow_matching_loss(
     size, length, action_dim = action.shape
     parent_actions = torch.rand((size, length, settings.parent_actions, action_dim), generator=generator) * 2.0 - 1.0
     child_actions = torch.rand((size, length, settings.child_actions, action_dim), generator=generator) * 2.0 - 1.0
-    has_next = ~batch.terminal & batch.mask
+    if batch.bootstrap_obs is None:
+        value_obs, value_action, value_terminal = next_obs, batch.next_action, batch.terminal
+        has_next = ~batch.terminal & batch.mask
+    else:
+        value_obs, value_action, value_terminal = batch.bootstrap_obs, batch.bootstrap_action, batch.bootstrap_terminal
+        has_next = batch.bootstrap_has_next & batch.mask
     with torch.no_grad():
         if settings.local_actions:
             soft_value = local_soft_value(
-                target_flow, next_obs, child_actions, batch.next_action, has_next, beta, settings.local_actions,
+                target_flow, value_obs, child_actions, value_action, has_next, beta, settings.local_actions,
                 settings.local_width, generator,
             )
         else:
-            child_values = beta * target_flow(next_obs.unsqueeze(2), child_actions)           # (B, L, K)
-            observed_child = beta * target_flow(next_obs, batch.next_action)                  # (B, L)
+            child_values = beta * target_flow(value_obs.unsqueeze(2), child_actions)          # (B, L, K)
+            observed_child = beta * target_flow(value_obs, value_action)                      # (B, L)
             # The observed next action is a child edge only where the episode goes on.
             observed_child = torch.where(has_next, observed_child, torch.full_like(observed_child, -math.inf))
             edges = torch.cat([observed_child.unsqueeze(-1), child_values], dim=-1)
             counts = settings.child_actions + has_next.to(child_values.dtype)
+            if settings.refine_actions:
+                edges = torch.cat([edges, refined_child_values(
+                    target_flow, value_obs, torch.cat([value_action.unsqueeze(2), child_actions], dim=2), edges,
+                    settings.refine_actions, settings.local_width, generator) * beta], dim=-1)
+                counts = counts + settings.refine_actions
             soft_value = (torch.logsumexp(edges, dim=-1) - torch.log(counts)) / beta
-        if discount < 1.0:
-            outflow = discount * soft_value
-        else:
-            outflow = torch.where(batch.terminal, torch.zeros_like(soft_value), soft_value)
+        if discount >= 1.0:
+            soft_value = torch.where(value_terminal, torch.zeros_like(soft_value), soft_value)
+        if batch.future_reward is not None:
+            # n-step: s_{t+1}'s value from its stored continuation, r_{t+1} + ... + gamma^(m-1) r_{t+m} + gamma^m V.
+            powers = discount ** torch.arange(batch.future_reward.shape[-1], dtype=soft_value.dtype)
+            soft_value = (batch.future_reward * powers).sum(-1) + discount ** batch.future_steps.to(soft_value.dtype) * soft_value
+        outflow = discount * soft_value if discount < 1.0 else soft_value
     if inflow_edges == "observed":
-        return trajectory_loss(flow(obs, action) - batch.reward, outflow, batch.mask)
+        return sum(trajectory_loss(values - batch.reward, outflow, batch.mask) for values in flow.members(obs, action))
     with torch.no_grad():
         parents = retrieval(next_obs.unsqueeze(2), parent_actions)                            # (B, L, K, S)
         parent_rewards = -batch.distance.unsqueeze(-1) - settings.control_cost * (parent_actions**2).sum(-1)
         edge_rewards = torch.cat([batch.reward.unsqueeze(-1), parent_rewards], dim=-1)      # (B, L, K+1)
     in_states = torch.cat([obs.unsqueeze(2), parents], dim=2)
     in_actions = torch.cat([action.unsqueeze(2), parent_actions], dim=2)
-    edge_values = flow(in_states, in_actions) - edge_rewards
-    if inflow_edges == "per_edge":
+    # One loss per member of F (one for a single network), each towards the same outflow.
+    return sum(_inflow_loss(values - edge_rewards, outflow, batch, settings) for values in flow.members(in_states, in_actions))
+
+
+def _inflow_loss(edge_values: torch.Tensor, outflow: torch.Tensor, batch: FlowBatch, settings: SoftFlowSettings) -> torch.Tensor:
+    """soft_flow_matching_loss's term of one flow network: its parent edges' values f - r (B, L, K+1) against the outflow."""
+    beta = settings.beta
+    if settings.inflow_edges == "per_edge":
         return masked_trajectory_mean(((edge_values - outflow.unsqueeze(-1)) ** 2).mean(-1), batch.mask)
     if settings.drop_stale_observed and batch.stale is not None:
         # A transition from before a change of the arm is a parent edge of the old dynamics; G, trained on

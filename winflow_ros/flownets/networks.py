@@ -14,7 +14,29 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
-MATMUL_PRECISIONS = ("bf16", "ieee")
+MATMUL_PRECISIONS = ("auto", "bf16", "ieee")
+# CPU flags (Linux /proc/cpuinfo) of native bfloat16 matrix products; without them oneDNN emulates bf16
+# and it costs about twice float32 (docs/benchmarks.md, "Precision by CPU").
+NATIVE_BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
+
+
+def cpu_flags(cpuinfo: str = "/proc/cpuinfo") -> frozenset[str]:
+    """The flags of the first CPU listed in cpuinfo; empty where there is no such file (not Linux)."""
+    try:
+        with open(cpuinfo, encoding="utf-8") as stream:
+            for line in stream:
+                if line.startswith("flags"):
+                    return frozenset(line.partition(":")[2].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def resolve_precision(precision: str, flags: frozenset[str] | None = None) -> str:
+    """The matmul precision to run: "auto" is "bf16" where the CPU has native bf16 products, else "ieee"."""
+    if precision != "auto":
+        return precision
+    return "bf16" if NATIVE_BF16_FLAGS & (cpu_flags() if flags is None else flags) else "ieee"
 
 
 _precision_lock = threading.Lock()
@@ -54,15 +76,23 @@ def matmul_precision(precision: str) -> Iterator[None]:
 
 
 class _PairMLP(nn.Module):
-    """ReLU MLP of (state, action) with broadcasting leading dimensions: state (..., 1 or n, S), action (..., n, A)."""
+    """ReLU MLP of (state, action) with broadcasting leading dimensions: state (..., 1 or n, S), action (..., n, A).
 
-    def __init__(self, state_dim: int, action_dim: int, hidden: int, layers: int, out_dim: int) -> None:
+    layer_norm puts a LayerNorm before every ReLU (normalised critics train stably at higher update
+    ratios: Ball et al. 2023, Nauman et al. 2024).
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: int, layers: int, out_dim: int,
+                 layer_norm: bool = False) -> None:
         super().__init__()
+        self.state_dim = state_dim
         self.state_in = nn.Linear(state_dim, hidden)
         self.action_in = nn.Linear(action_dim, hidden, bias=False)
         body: list[nn.Module] = []
         for _ in range(layers - 1):
+            body += [nn.LayerNorm(hidden)] if layer_norm else []
             body += [nn.ReLU(), nn.Linear(hidden, hidden)]
+        body += [nn.LayerNorm(hidden)] if layer_norm else []
         body += [nn.ReLU(), nn.Linear(hidden, out_dim)]
         self.body = nn.Sequential(*body)
 
@@ -73,12 +103,48 @@ class _PairMLP(nn.Module):
 class FlowNetwork(_PairMLP):
     """F: (state, action) -> log edge flow log F(s, a), unbounded (the loss works in log space)."""
 
-    def __init__(self, state_dim: int, action_dim: int, hidden: int, layers: int) -> None:
-        super().__init__(state_dim, action_dim, hidden, layers, out_dim=1)
+    def __init__(self, state_dim: int, action_dim: int, hidden: int, layers: int, layer_norm: bool = False) -> None:
+        super().__init__(state_dim, action_dim, hidden, layers, out_dim=1, layer_norm=layer_norm)
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Log-flows with the broadcast leading shape of state and action (no trailing 1)."""
         return super().forward(state, action).squeeze(-1)
+
+    def members(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The one member's log-flows with a leading member axis of 1 (FlowEnsemble's interface)."""
+        return self(state, action).unsqueeze(0)
+
+
+class FlowEnsemble(nn.Module):
+    """Several independently initialised flow networks; their smallest output is the flow (clipped double
+    estimates: Fujimoto et al. 2018, SAC's twin critics).
+
+    A maximum over noisy values is biased upward, and both the sampler's argmax and the soft value of
+    the outflow are near-maxima at a large flow_beta; the minimum over members cancels that bias.
+    Each member is trained towards the same target (members()).
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: int, layers: int, count: int,
+                 layer_norm: bool = False) -> None:
+        super().__init__()
+        self.state_dim = state_dim
+        self.flows = nn.ModuleList(FlowNetwork(state_dim, action_dim, hidden, layers, layer_norm) for _ in range(count))
+
+    def members(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Each member's log-flows (count, broadcast leading shape)."""
+        return torch.stack([flow(state, action) for flow in self.flows])
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The members' minimum, with the broadcast leading shape of state and action."""
+        return self.members(state, action).amin(dim=0)
+
+
+def flow_network(state_dim: int, action_dim: int, hidden: int, layers: int, heads: int,
+                 layer_norm: bool = False) -> FlowNetwork | FlowEnsemble:
+    """F as the config asks: one network, or an ensemble of `heads` whose minimum is the flow."""
+    if heads == 1:
+        return FlowNetwork(state_dim, action_dim, hidden, layers, layer_norm)
+    return FlowEnsemble(state_dim, action_dim, hidden, layers, heads, layer_norm)
 
 
 class RetrievalNetwork(_PairMLP):
