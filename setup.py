@@ -29,6 +29,7 @@ setup(
             "policy_node = winflow_ros.policy_node:main",
             "recorder = winflow_ros.recorder_node:main",
             "analyze = winflow_ros.analysis:main",
+            "reindex = winflow_ros.bag_repair:main",
             "benchmark = winflow_ros.benchmark.cli:main",
         ],
     },

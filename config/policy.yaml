@@ -12,6 +12,7 @@ winflow_policy:
     checkpoint_dir: ""              # directory of winflow_policy.ckpt; empty: $ROS_HOME/winflow_policy (~/.ros/...)
     checkpoint_every_episodes: 0    # periodic checkpoint every N trained episodes; 0: only on ~/save_checkpoint
     resume: true                    # at start, continue from the checkpoint in checkpoint_dir if there is one
+    tensorboard_dir: ""             # TensorBoard scalars (returns, losses, phase, faults, detections) here; empty: none
     eval_every_episodes: 20         # an evaluation round after every N dual-phase training episodes; 0: never
     eval_episodes: 5                # a round: argmax of F on the fixed targets of sim seeds eval_seed + i, not stored
     eval_seed: 1000000              # the benchmark's evaluation seed: a round's targets are its first evaluation episodes
@@ -42,13 +43,16 @@ winflow_policy:
     outflow_actions: 32             # exp_return: uniform child actions per state in the outflow
     outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)
     outflow_local_width: 0.2        # exp_return: half-width of the box around a_{t+1} they are drawn in
+    outflow_refine_actions: 0       # exp_return: child actions in the box around the best child found (a local search for the max)
 
     # networks (ReLU MLPs)
     flow_hidden: 128
     flow_layers: 2
+    flow_heads: 1                   # exp_return: members of F; the flow is their minimum (2: clipped double estimates)
+    flow_layer_norm: false          # LayerNorm before every ReLU of F
     retrieval_hidden: 128
     retrieval_layers: 3
-    matmul_precision: bf16          # float32 matrix products: bf16 (bfloat16 factors, float32 sums; faster with AMX) | ieee
+    matmul_precision: auto          # float32 matrix products: auto (bf16 where the CPU has native bf16, else ieee) | bf16 | ieee
 
     # optimisation (Adam)
     flow_lr: 0.001
@@ -58,6 +62,7 @@ winflow_policy:
     flow_batch_size: 256            # transitions per flow update (flow_batch: transitions)
     flow_batch_episodes: 4          # trajectories per flow update (flow_batch: episodes)
     flow_updates_per_episode: 50
+    flow_nstep: 1                   # exp_return: outflow of s' from n - 1 stored steps of its episode, then F's soft value
     retrieval_batch_size: 256
     retrieval_updates_per_episode: 10
 

@@ -17,7 +17,8 @@ import mujoco
 import numpy as np
 from gymnasium.utils import seeding
 
-from sim_bridge.arm import CONTROL_PERIOD, FRAME_SKIP, JOINT_LIMITS, JOINT_NAMES, N_ACTUATORS, TIMESTEP
+from sim_bridge.arm import (ARM_HEIGHT, CONTROL_PERIOD, FRAME_SKIP, JOINT_LIMITS, JOINT_NAMES, LINK_LENGTHS,
+                            N_ACTUATORS, TIMESTEP)
 from sim_bridge.faults import KNOBS, FaultSpec, validate_actuator_scale, validate_joint_range
 from winflow_common.validation import finite_vector
 
@@ -83,6 +84,11 @@ class ReacherPhysics:
             own = tuple(joint.range) if model.jnt_limited[joint.id] else None
             if own != limits:
                 problems.append(f"{name} range {own}, expected {limits}")
+        # The arm's kinematics (arm.link_points): body1 and the fingertip along x of their parents.
+        offsets = [tuple(model.body(name).pos) for name in ("body0", "body1", "fingertip")]
+        expected = [(0.0, 0.0, ARM_HEIGHT), (LINK_LENGTHS[0], 0.0, 0.0), (LINK_LENGTHS[1], 0.0, 0.0)]
+        if not np.allclose(offsets, expected):
+            problems.append(f"body offsets {offsets}, expected {expected}")
         if problems:
             raise RuntimeError(f"{MODEL_PATH} is not the Reacher-v5 model this code expects: {'; '.join(problems)}")
 

@@ -14,7 +14,7 @@ import time
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PointStamped
+from geometry_msgs.msg import Point, PointStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -22,8 +22,9 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
+from visualization_msgs.msg import Marker, MarkerArray
 
-from sim_bridge.arm import JOINT_NAMES
+from sim_bridge.arm import JOINT_NAMES, link_points
 from sim_bridge.faults import KNOBS
 from sim_bridge.physics import ArmState, ReacherPhysics, validate_action
 from winflow_common import graph
@@ -35,6 +36,10 @@ MODES = ("lockstep", "realtime")
 WORLD_FRAME = "world"
 DIAGNOSTICS_PERIOD = 1.0  # s (wall)
 DROP_WARNING_PERIOD = 2.0  # s (wall) between two warnings about dropped commands
+ARENA_HALF_WIDTH = 0.3  # m, the arena's walls in reacher.xml (for the markers' outline)
+# Marker namespaces and colours (reacher.xml's rgba): what an RViz or Foxglove user toggles.
+MARKER_COLOURS = {"links": (0.0, 0.4, 0.6), "joints": (0.9, 0.4, 0.6), "fingertip": (0.0, 0.8, 0.6),
+                  "target": (0.9, 0.2, 0.2), "arena": (0.9, 0.4, 0.6)}
 
 
 def _stamp(sim_time: float) -> Time:
@@ -70,6 +75,8 @@ class ReacherSimNode(Node):
         self._target_pub = self.create_publisher(PointStamped, graph.TARGET.name, qos(graph.TARGET))
         self._fingertip_pub = self.create_publisher(PointStamped, graph.FINGERTIP.name, qos(graph.FINGERTIP))
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, graph.DIAGNOSTICS.name, qos(graph.DIAGNOSTICS))
+        self._marker_pub = self.create_publisher(MarkerArray, graph.ARM_MARKERS.name,
+                                                 qos(graph.ARM_MARKERS))
         self._last_messages = self._state_messages(self._physics.state())
         self.create_subscription(Float64MultiArray, graph.JOINT_COMMANDS.name, self._on_command, qos(graph.JOINT_COMMANDS))
         self.create_service(Trigger, "~/reset", self._on_reset)
@@ -77,6 +84,7 @@ class ReacherSimNode(Node):
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
         self._step_timer = None
         self._heartbeat_timer = None
+        self._marker_timer = None
         self._configure_timers()
 
         self.add_on_set_parameters_callback(self._validate_parameters)
@@ -114,6 +122,9 @@ class ReacherSimNode(Node):
         self.declare_parameter("republish_period", 0.5, descriptor(
             "lockstep mode heartbeat: while no command arrives the current state is re-published (same stamp) "
             "about this often, in wall seconds", floats=(0.01, 60.0)))
+        self.declare_parameter("marker_rate_hz", 5.0, descriptor(
+            "arm_markers (visualization_msgs/MarkerArray of the current state for RViz and Foxglove) per wall "
+            "second; 0 publishes none", floats=(0.0, 100.0)))
         for knob in KNOBS.values():  # the fault knobs of the arm, one parameter each
             knob_descriptor = descriptor(knob.description, constraints=knob.constraints)
             if knob.neutral:
@@ -151,7 +162,7 @@ class ReacherSimNode(Node):
         self._apply_fault_parameters([name for name in KNOBS if name in names])
         if "seed" in names:
             self._pending_seed = self._param("seed")
-        if names & {"mode", "rate_hz", "republish_period"}:
+        if names & {"mode", "rate_hz", "republish_period", "marker_rate_hz"}:
             self._configure_timers()
 
     def _apply_fault_parameters(self, names: list[str]) -> None:
@@ -159,13 +170,15 @@ class ReacherSimNode(Node):
             self._physics.set_knob(name, list(self._param(name)))
 
     def _configure_timers(self) -> None:
-        for timer in (self._step_timer, self._heartbeat_timer):
+        for timer in (self._step_timer, self._heartbeat_timer, self._marker_timer):
             if timer is not None:
                 self.destroy_timer(timer)
-        self._step_timer = None
+        self._step_timer = self._marker_timer = None
         if self._param("mode") == "realtime":
             self._step_timer = self.create_timer(1.0 / self._param("rate_hz"), self._on_tick)
         self._heartbeat_timer = self.create_timer(self._param("republish_period"), self._on_heartbeat)
+        if self._param("marker_rate_hz") > 0:
+            self._marker_timer = self.create_timer(1.0 / self._param("marker_rate_hz"), self._publish_markers)
 
     # ---- stepping ---------------------------------------------------------------------------
 
@@ -249,6 +262,12 @@ class ReacherSimNode(Node):
         point.point.x, point.point.y, point.point.z = (float(v) for v in position)
         return point
 
+    def _publish_markers(self) -> None:
+        """The arm of the last published state as markers, stamped with its sim time (a wall-clock timer:
+        a few per second whatever the sim's speed, so a bag stays small and a viewer smooth enough)."""
+        _, joints, target, _ = self._last_messages
+        self._marker_pub.publish(arm_markers(joints, target.point))
+
     def _publish_diagnostics(self) -> None:
         new_drops = self._dropped - self._dropped_at_last_diagnostics
         self._dropped_at_last_diagnostics = self._dropped
@@ -312,6 +331,37 @@ class ReacherSimNode(Node):
         response.success = True
         response.message = "paused" if self._paused else "running"
         return response
+
+
+def arm_markers(joints: JointState, target: Point) -> MarkerArray:
+    """Links, joints, fingertip, target and arena of one state in the world frame, at the state's stamp.
+
+    The pose is the forward kinematics of the joint angles (arm.link_points), what a URDF and
+    robot_state_publisher would show from joint_states; the fingertip topic is MuJoCo's body position,
+    computed one physics substep (0.01 s) before the step's end, as Reacher-v5's reward sees it.
+    """
+    base, elbow, tip = link_points(joints.position)
+    wall = ARENA_HALF_WIDTH
+    shapes = {  # namespace: (type, diameter or line width, points)
+        "links": (Marker.LINE_STRIP, 0.02, [base, elbow, tip]),
+        "joints": (Marker.SPHERE_LIST, 0.03, [base, elbow]),
+        "fingertip": (Marker.SPHERE_LIST, 0.02, [tip]),
+        "target": (Marker.SPHERE_LIST, 0.02, [(target.x, target.y, target.z)]),
+        "arena": (Marker.LINE_STRIP, 0.01, [(-wall, -wall, 0.01), (wall, -wall, 0.01), (wall, wall, 0.01),
+                                           (-wall, wall, 0.01), (-wall, -wall, 0.01)]),
+    }
+    markers = []
+    for namespace, (marker_type, size, points) in shapes.items():
+        marker = Marker(ns=namespace, id=0, type=marker_type, action=Marker.ADD)
+        marker.header.stamp = joints.header.stamp
+        marker.header.frame_id = WORLD_FRAME
+        marker.pose.orientation.w = 1.0
+        marker.scale.x = marker.scale.y = marker.scale.z = size
+        marker.color.r, marker.color.g, marker.color.b = MARKER_COLOURS[namespace]
+        marker.color.a = 1.0
+        marker.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in points]
+        markers.append(marker)
+    return MarkerArray(markers=markers)
 
 
 def main(args: list[str] | None = None) -> None:

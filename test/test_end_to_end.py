@@ -23,7 +23,7 @@ def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
     out = tmp_path / "run"
     result = subprocess.run(
         [sys.executable, "-m", "winflow_ros.main_job", "--steps", str(STEPS), "--warmup-steps", str(WARMUP),
-         "--fault", "actuator_damage", "--fault-at", "0.5", "--out", str(out),
+         "--fault", "actuator_damage", "--fault-at", "0.5", "--out", str(out), "--tensorboard",
          "--domain-id", os.environ["ROS_DOMAIN_ID"]],
         cwd=REPO_ROOT, env=ros_env(), capture_output=True, text=True, timeout=400)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
@@ -35,11 +35,14 @@ def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
     bag = out / "bag"
     assert yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["storage_identifier"] \
         == "mcap"
-    episodes, faults, sim_status = [], [], []
+    episodes, faults, sim_status, marker_arrays = [], [], [], []
     with AnyReader([bag]) as reader:
         for connection, _, raw in reader.messages():
             msg = reader.deserialize(raw, connection.msgtype)
-            if connection.topic == "/learning/episode":
+            if connection.topic == "/arm_markers":
+                assert connection.msgtype == "visualization_msgs/msg/MarkerArray"
+                marker_arrays.append(msg)
+            elif connection.topic == "/learning/episode":
                 episodes.append(json.loads(msg.data))
             elif connection.topic == "/fault_events":
                 faults.append(json.loads(msg.data))
@@ -77,6 +80,22 @@ def test_main_job_trains_switches_a_fault_and_reports(tmp_path: Path) -> None:
     assert json.loads((out / "run.json").read_text())["fault_step"] == STEPS // 2
     assert {p.name for p in (out / "logs").iterdir()} == {"recorder.log", "sim.log", "fault_injector.log",
                                                          "policy.log"}
+    # The arm for Foxglove / RViz in the bag, and its clip before and after the fault in the report.
+    assert len(marker_arrays) > 10 and {m.ns for m in marker_arrays[-1].markers} >= {"links", "fingertip", "target"}
+    assert "![the arm before and after each fault switch](arm_clip.png)" in report
+    assert (out / "arm_clip.mp4").stat().st_size > 10_000 and (out / "arm_clip.png").read_bytes().startswith(b"\x89PNG")
+    # TensorBoard: the policy's scalars, read back as TensorBoard reads them.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    scalars = set(events.Tags()["scalars"])
+    assert {"episode/return", "evaluation/return", "evaluation/round_mean", "loss/flow_loss", "loss/retrieval_loss",
+            "learning_rate/retrieval_lr", "phase/index", "fault/active"} <= scalars, scalars
+    assert [e.step for e in events.Scalars("episode/return")] == list(range(50, STEPS + 1, 50))
+    assert [e.value for e in events.Scalars("episode/return")] == pytest.approx([e["return"] for e in training])
+    assert [e.value for e in events.Scalars("fault/active")][-1] == 1.0
+    assert [e.step for e in events.Scalars("evaluation/round_mean")] == [WARMUP + 1000]
 
 
 def test_ctrl_c_stops_every_node_cleanly_and_still_reports(tmp_path: Path) -> None:

@@ -247,3 +247,30 @@ def test_the_start_up_fault_is_applied_once_the_sim_appears(graph, logs):
     log = injector_log.read_text()
     assert "Traceback" not in log and "[ERROR]" not in log  # waiting for a starting sim is no failure
     assert "waiting for the sim" in log and re.search(r"fault 'actuator_damage' applied at sim time \d+\.\d{3} s", log)
+
+
+def test_a_restarted_sim_gets_the_fault_again(graph, logs):
+    """A sim killed (SIGKILL) and started again comes back healthy: the injector applies the wanted fault again
+    by itself and publishes it, so the fault state survives the sim's restart."""
+    import os
+    import signal
+
+    driver, _ = graph
+    namespace = ["-r", "__ns:=/sim_restart", "-r", "/clock:=/sim_restart/clock"]
+    injector_log = logs / "restart_injector.log"
+    with node_process("winflow_ros.fault_injector_node", ["--ros-args", *namespace, "-p", "fault:=actuator_damage"],
+                      log_path=injector_log):
+        events = FaultEvents(driver.node, "/sim_restart/fault_events")
+        for generation in range(2):
+            with node_process("sim_bridge.sim_node", ["--ros-args", *namespace],
+                              log_path=logs / f"restart_sim{generation}.log") as sim:
+                wait_until(lambda: len(events.events) > generation, 60, driver.spin,
+                           what=f"the fault applied to sim {generation + 1}")
+                assert events.events[-1]["fault"] == "actuator_damage"
+                assert driver.get_parameters("/sim_restart/reacher_sim", ["actuator_scale"]) == {
+                    "actuator_scale": [0.25, 0.25]}
+                if generation == 0:
+                    os.killpg(sim.pid, signal.SIGKILL)
+                    sim.wait(timeout=10)
+    assert len(events.events) == 2 and events.events[1]["sim_time"] < events.events[0]["sim_time"] + 5.0
+    assert "the sim restarted: applying fault 'actuator_damage' again" in injector_log.read_text()

@@ -78,3 +78,28 @@ def test_progress_rate_is_the_current_phases_own() -> None:
     assert clock.rate(episode("warmup", 1050), now=1.0) == 1000.0  # warm-up: fast
     assert clock.rate(episode("dual", 1100), now=2.0) is None      # a new phase: measured afresh
     assert clock.rate(episode("dual", 1200), now=4.0) == 50.0
+
+
+def test_the_exported_ros_domain_is_the_default_and_the_job_says_why(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("ROS_DOMAIN_ID", "61")
+    args = parse_args(["--out", str(tmp_path / "a")])
+    assert (args.domain_id, args.domain_source) == (61, "the exported ROS_DOMAIN_ID")
+    assert parse_args(["--out", str(tmp_path / "b"), "--domain-id", "7"]).domain_id == 7
+    monkeypatch.delenv("ROS_DOMAIN_ID")
+    args = parse_args(["--out", str(tmp_path / "c")])
+    assert 201 <= args.domain_id <= 230 and "no ROS_DOMAIN_ID exported" in args.domain_source
+    monkeypatch.setenv("ROS_DOMAIN_ID", "300")
+    with pytest.raises(SystemExit):
+        parse_args(["--out", str(tmp_path / "d")])
+
+
+def test_the_eta_is_for_the_whole_run_and_weighs_the_slower_dual_phase() -> None:
+    from winflow_ros.main_job import DUAL_SLOWDOWN, _progress, whole_run_eta
+
+    warmup = EpisodeRecord(episode=10, env_steps=500, episode_return=-40.0, phase="warmup")
+    eta, basis = whole_run_eta(warmup, steps=30_000, warmup_steps=2000, rate=350.0)
+    assert eta == pytest.approx(1500 / 350 + 28_000 * DUAL_SLOWDOWN / 350) and "estimated" in basis
+    dual = EpisodeRecord(episode=400, env_steps=20_000, episode_return=-6.0, phase="dual")
+    assert whole_run_eta(dual, steps=30_000, warmup_steps=2000, rate=50.0) == (200.0, "at the dual-phase rate")
+    line = _progress(warmup, 30_000, 350.0, 2000)
+    assert "500/30000 env steps | episode 10" in line and "eta 9 min 24 s for the whole run" in line

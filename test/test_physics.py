@@ -116,3 +116,16 @@ def test_bad_action_raises_and_changes_nothing(action, reason):
     with pytest.raises(ValueError, match=reason):
         physics.step(action)
     np.testing.assert_array_equal(integration_state(physics), before)
+
+
+def test_link_points_are_the_models_forward_kinematics():
+    """arm.link_points (the markers' and the clip's arm) is where MuJoCo puts the elbow and the fingertip."""
+    from sim_bridge.arm import link_points
+
+    physics = ReacherPhysics(seed=2)
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        state = physics.step(rng.uniform(-1, 1, 2))
+        mujoco.mj_kinematics(physics.model, physics.data)  # body positions of the state's own qpos
+        bodies = [physics.data.xpos[physics.model.body(name).id] for name in ("body0", "body1", "fingertip")]
+        assert np.allclose(link_points(state.qpos), bodies, atol=1e-12)

@@ -1,6 +1,7 @@
 """Recorder (real rclpy publishers -> real rosbag2 files) and analysis (bag -> PNG + markdown, errors)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -14,6 +15,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from ros_helpers import node_process, ros_env, stop_process, wait_until
+from winflow_common.graph import EpisodeRecord, FaultEventRecord
 from winflow_ros import analysis
 from winflow_ros.recorder_node import DEFAULT_TOPICS
 
@@ -33,9 +35,12 @@ def _episode(index: int, ret: float, phase: str, wall_time: float | None = None,
     return json.dumps(record if wall_time is None else {**record, "wall_time": wall_time})
 
 
-def _fault(name: str, wall_time: float, settings: dict | None = None) -> str:
-    return json.dumps({"fault": name, "settings": settings or {}, "sim_time": 0.0, "sim_step": 0,
-                       "wall_time": wall_time})
+def _fault(name: str, wall_time: float, settings: dict | None = None, sim_time: float | None = None) -> str:
+    """A fault_events record; its sim time by default that of its wall time in the designed runs (episode i
+    ends at wall time 1000 + i, sim time 1.02 i)."""
+    sim_time = max(0.0, 1.02 * (wall_time - 1000.0)) if sim_time is None else sim_time
+    return json.dumps({"fault": name, "settings": settings or {}, "sim_time": sim_time,
+                       "sim_step": round(sim_time / 0.02), "wall_time": wall_time})
 
 
 def write_bag(path: Path, storage: StoragePlugin, records: list[tuple[str, float, str]]) -> Path:
@@ -259,6 +264,117 @@ def test_a_fault_before_any_episode_has_no_baseline(tmp_path: Path) -> None:
     assert (fault.pre_mean, fault.threshold, fault.steps_to_recover) == (None, pytest.approx(-27.5), 500)  # -25 - 0.1 x 25
 
 
+class LockstepRun:
+    """Records as the policy node and the fault injector publish them in a lockstep run: each episode is 50
+    control steps of 0.02 s of sim time (1 s), then a reset (0.02 s); the sim clock stands still while the
+    policy trains at the end of an episode, and the episode's record is stamped (wall time) after training."""
+
+    def __init__(self, wall_start: float = 5000.0) -> None:
+        self.records: list[tuple[str, float, str]] = []
+        self.wall, self.sim_time = wall_start, 0.0
+
+    def episode(self, env_steps: int, ret: float, phase: str = "dual", training_s: float = 0.4) -> None:
+        self.sim_time += 50 * 0.02
+        self.wall += 1.0 + training_s  # the episode's steps, then its end-of-episode training
+        # The policy's sim time: its last state's stamp (ns) * 1e-9, as online.py computes it.
+        record = EpisodeRecord(episode=env_steps // 50, env_steps=env_steps, episode_return=ret, phase=phase,
+                               losses={"flow_loss": 1.0}, buffer_size=env_steps, sim_time=self.stamp_ns() * 1e-9,
+                               wall_time=self.wall)
+        self.records.append(("/learning/episode", self.wall, record.to_json()))
+        self.sim_time += 0.02  # the reset before the next episode
+
+    def stamp_ns(self) -> int:
+        return round(self.sim_time * 1e9)
+
+    def clock_time(self) -> float:
+        """The fault injector's sim time: /clock's sec + nanosec * 1e-9 (not always the float above)."""
+        return self.stamp_ns() // 1_000_000_000 + self.stamp_ns() % 1_000_000_000 * 1e-9
+
+    def switch(self, fault: str, sim_time: float, wall_time: float) -> None:
+        record = FaultEventRecord(fault=fault, settings={}, sim_time=sim_time, sim_step=round(sim_time / 0.02),
+                                  wall_time=wall_time)
+        self.records.append(("/fault_events", wall_time, record.to_json()))
+
+    def restart_sim(self) -> None:
+        """A sim process that comes back starts its clock at 0."""
+        self.sim_time = 0.0
+
+
+def test_a_switch_during_end_of_episode_training_is_placed_after_that_episode(tmp_path: Path) -> None:
+    """The issue's case: `ros2 param set /fault_injector fault actuator_damage` lands while the policy trains
+    after episode 59 (env step 2950): applied at that episode's last sim time, published before the
+    episode's record. By wall time it went before episode 59 (fault step 2900); by sim time it is after."""
+    run = LockstepRun()
+    run.switch("none", 0.0, run.wall)
+    for i in range(1, 101):
+        run.episode(50 * i, -10.0 if i <= 59 else -30.0, "warmup" if i <= 20 else "dual")
+        if i == 59:
+            run.sim_time -= 0.02  # the clock stands at the episode's last state during training
+            _, wall, _ = run.records[-1]
+            run.switch("actuator_damage", run.clock_time(), wall - 0.2)  # before the record's stamp
+            run.sim_time += 0.02
+    bag = write_bag(tmp_path / "bag", StoragePlugin.MCAP, run.records)
+    # By wall time the switch would precede episode 59's record (the old placement):
+    (switch,) = [json.loads(text) for topic, _, text in run.records if topic == "/fault_events"][1:]
+    episode_59 = next(json.loads(t) for topic, _, t in run.records if topic == "/learning/episode"
+                      and json.loads(t)["env_steps"] == 2950)
+    assert switch["wall_time"] < episode_59["wall_time"]
+    # One sim instant, two floats (60.16 and 60.160000000000004): they must compare as one.
+    assert switch["sim_time"] == pytest.approx(episode_59["sim_time"]) and switch["sim_time"] < episode_59["sim_time"]
+
+    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=10, reference_levels=LEVELS)
+    (damage,) = summary.faults
+    assert damage.env_steps == 2950
+    assert damage.pre_mean == pytest.approx(-10.0)  # episode 59 ran on the intact arm: it is before the switch
+    assert damage.post_first_mean == pytest.approx(-30.0)
+    assert json.loads((tmp_path / "report" / analysis.SUMMARY_JSON).read_text())["fault_step"] == 2950
+    assert "| 1 | actuator_damage | 2950 |" in report.read_text()
+    assert analysis.read_bag(bag).timeline == "sim time"
+
+
+def test_a_restarted_sim_keeps_one_timeline(tmp_path: Path) -> None:
+    """The sim and the policy restart (the policy resumes from its checkpoint at 1500): the sim clock starts at
+    0 again. A switch at sim time 5.1 of the new sim belongs after its 5th episode, not back in the first run."""
+    run = LockstepRun()
+    run.switch("none", 0.0, run.wall)
+    for i in range(1, 41):
+        run.episode(50 * i, -10.0)
+    run.restart_sim()
+    run.wall += 30.0
+    for k, i in enumerate(range(31, 61), 1):
+        run.episode(50 * i, -10.0 if k <= 5 else -30.0)
+        if k == 5:
+            run.switch("actuator_damage", round(run.sim_time, 6), run.wall + 0.05)
+    bag = write_bag(tmp_path / "bag", StoragePlugin.SQLITE3, run.records)
+    log = analysis.read_bag(bag)
+    assert [(r.env_steps, r.from_agent_steps, r.to_agent_steps) for r in log.restarts] == [(2000, 2000, 1500)]
+    positions = [e.position for e in log.episodes]
+    assert positions == sorted(positions)
+    (damage,) = analysis.summarize(log, reference_levels=LEVELS).faults
+    assert damage.env_steps == 2000 + 5 * 50  # the bag's env-step axis goes on from 2000 after the restart
+    assert damage.pre_mean == pytest.approx(-10.0) and damage.post_first_mean == pytest.approx(-30.0)
+
+
+def test_a_bag_of_a_resumed_policy_starts_at_its_first_episode(tmp_path: Path) -> None:
+    """A new bag of a policy resumed from its checkpoint at 2800 env steps: its first episode ends at 2850. The
+    phase table and the shaded plot begin there (they said dual 0 - 3900); a switch before it is at 2800."""
+    run = LockstepRun()
+    run.sim_time = 120.0
+    run.switch("actuator_damage", run.sim_time, run.wall)  # the fault was on when the bag began
+    for steps in range(2850, 3901, 50):
+        run.episode(steps, -20.0)
+    png, report, summary = analysis.analyze(write_bag(tmp_path / "bag", StoragePlugin.MCAP, run.records),
+                                            tmp_path / "report", reference_levels=LEVELS)
+    assert summary.phases == [("dual", 2800, 3900)]
+    assert "| dual | 2800 - 3900 |" in report.read_text()
+    assert summary.faults[0].env_steps == 2800
+    assert json.loads((tmp_path / "report" / analysis.SUMMARY_JSON).read_text())["fault_step"] == 2800
+    # The shading is drawn from summary.phases: a plot from the old table (0 - 3900) differs.
+    log = analysis.read_bag(tmp_path / "bag")
+    analysis.plot(log, dataclasses.replace(summary, phases=[("dual", 0, 3900)]), tmp_path / "old.png")
+    assert png.read_bytes() != (tmp_path / "old.png").read_bytes()
+
+
 def _run_analyze(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "winflow_ros.analysis", *args], env=ros_env(),
                           capture_output=True, text=True, timeout=60)
@@ -334,7 +450,7 @@ def test_recorder_keeps_every_message_of_live_publishers(tmp_path: Path, storage
             returns = node.create_publisher(Float64, "learning/episode_return", QoSProfile(depth=100))
             chatter = node.create_publisher(String, "chatter", QoSProfile(depth=100))
             # Transient local: published before the recorder matched, still recorded.
-            faults.publish(String(data=_fault("none", time.time())))
+            faults.publish(String(data=_fault("none", time.time(), sim_time=0.0)))
             phase.publish(String(data="dual"))
             adaptation.publish(String(data=_detection(1000, time.time())))
             wait_until(lambda: all(p.get_subscription_count() >= 1
@@ -345,7 +461,7 @@ def test_recorder_keeps_every_message_of_live_publishers(tmp_path: Path, storage
                 episodes.publish(String(data=_episode(i, ret, "dual", time.time())))
                 returns.publish(Float64(data=ret))
                 chatter.publish(String(data=f"chat {i}"))
-            faults.publish(String(data=_fault("actuator_damage", time.time())))
+            faults.publish(String(data=_fault("actuator_damage", time.time(), sim_time=1.02 * 41)))
             for _ in range(10):
                 spin()
             assert stop_process(recorder) == 0

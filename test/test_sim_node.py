@@ -226,3 +226,39 @@ def test_a_bad_start_up_parameter_is_refused_with_its_reason(tmp_path):
         assert process.wait(timeout=30) == 2
     text = log.read_text()
     assert "actuator_scale[0] = 0.0 is outside (0, 1]" in text and "Traceback" not in text
+
+
+def test_arm_markers_show_the_published_state_in_the_world_frame(sim):
+    """The markers' fingertip is the forward kinematics of joint_states and lies where the fingertip topic
+    says, up to the tip's travel in the one physics substep (0.01 s) by which MuJoCo's body position lags."""
+    from sim_bridge.arm import LINK_LENGTHS, TIMESTEP, link_points
+    from visualization_msgs.msg import MarkerArray
+
+    from winflow_common import graph
+
+    arrays = []
+    sim.node.create_subscription(MarkerArray, graph.ARM_MARKERS.name, arrays.append, 10)
+    states = sim.seeded_run(21, COMMANDS[:12])
+    wait_until(lambda: any(_stamp_of(a) == states[-1].stamp_ns for a in arrays), 10, sim.spin,
+               what="the markers of the last state")
+    array = next(a for a in arrays if _stamp_of(a) == states[-1].stamp_ns)
+    markers = {marker.ns: marker for marker in array.markers}
+    assert set(markers) == {"links", "joints", "fingertip", "target", "arena"}
+    assert {marker.header.frame_id for marker in array.markers} == {"world"}
+    state = states[-1]
+    [tip] = [(p.x, p.y, p.z) for p in markers["fingertip"].points]
+    assert tip == pytest.approx(link_points(state.position)[2], abs=1e-12)
+    assert [(p.x, p.y, p.z) for p in markers["links"].points][-1] == tip
+    travel = (abs(state.velocity[0]) * sum(LINK_LENGTHS) + abs(state.velocity[1]) * LINK_LENGTHS[1]) * TIMESTEP
+    assert math.dist(tip, state.fingertip) <= travel + 1e-6
+    [target] = [(p.x, p.y, p.z) for p in markers["target"].points]
+    assert target == state.target
+    # Between steps the markers repeat the held state (a few per second), never a newer or older one.
+    count = len(arrays)
+    wait_until(lambda: len(arrays) >= count + 2, 5, sim.spin, what="markers while the sim is idle")
+    assert {_stamp_of(a) for a in arrays[count:]} == {state.stamp_ns}
+
+
+def _stamp_of(array) -> int:
+    stamp = array.markers[0].header.stamp
+    return stamp.sec * 1_000_000_000 + stamp.nanosec

@@ -128,3 +128,21 @@ def test_zero_torque_return_is_the_measured_level() -> None:
         returns.append(total)
     # Standard error of 200 resets is about 0.33 (per-episode std 4.65).
     assert abs(np.mean(returns) - task.ZERO_TORQUE_RETURN) < 1.0
+
+
+def test_zero_torque_on_the_fixed_evaluation_targets() -> None:
+    """The benchmark's 10 evaluation episodes and the online rounds' first 5: deterministic resets, so
+    task.ZERO_TORQUE_EVAL_RETURN and ZERO_TORQUE_ROUND_RETURN are these returns to their two decimals."""
+    from winflow_ros.gym_env import make_env
+
+    env = make_env(seed=0)
+    returns = []
+    for index in range(10):
+        env.reset(seed=task.EVAL_SEED + index)
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+            total, done = total + reward, terminated or truncated
+        returns.append(total)
+    assert round(float(np.mean(returns)), 2) == task.ZERO_TORQUE_EVAL_RETURN
+    assert round(float(np.mean(returns[:5])), 2) == task.ZERO_TORQUE_ROUND_RETURN

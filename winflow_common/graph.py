@@ -61,8 +61,10 @@ PHASE = Topic("learning/phase", "std_msgs/msg/String", latched=True, depth=1)
 # The policy's fault detections (AdaptationRecord); latched, so a late recorder still gets the last ones.
 ADAPTATION = Topic("learning/adaptation", "std_msgs/msg/String", latched=True, depth=100)
 DIAGNOSTICS = Topic("diagnostics", "diagnostic_msgs/msg/DiagnosticArray")
+# The arm as RViz / Foxglove markers (links, joints, fingertip, target; frame world), a few per wall second.
+ARM_MARKERS = Topic("arm_markers", "visualization_msgs/msg/MarkerArray")
 TOPICS: tuple[Topic, ...] = (JOINT_STATES, TARGET, FINGERTIP, CLOCK, JOINT_COMMANDS, FAULT_EVENTS, EPISODES,
-                             EPISODE_RETURNS, PHASE, ADAPTATION, DIAGNOSTICS)
+                             EPISODE_RETURNS, PHASE, ADAPTATION, DIAGNOSTICS, ARM_MARKERS)
 
 
 def qos(topic: Topic) -> Any:

@@ -2,11 +2,21 @@
 
 Reads any rosbag2 bag (MCAP or sqlite3; the recorder's or one from `ros2 bag record`) holding
 `learning/episode` (std_msgs/String JSON, one per episode) and, if present, `fault_events`
-(std_msgs/String JSON, one per fault switch). Episodes and fault events are put on one time line
-by wall-clock time: a record's own `wall_time` (the policy and the fault injector stamp theirs when
-they publish), else the bag's receive time. Sim time is not used because it restarts when the sim
-does. A fault's env step is the env steps of the last training episode that ended before the switch
-(the main job switches between episodes, so this is the step it printed).
+(std_msgs/String JSON, one per fault switch). Episodes, fault events and detections are put on one
+time line by sim time, which every record carries (an episode's is that of its last state, a fault
+event's the sim clock when the sim applied it): an episode stamped after its end-of-episode
+training still ends before a switch applied during that training. A sim that restarts starts its
+clock anew, so the time line is made of sim runs, one after the other: a new run begins where the
+episodes' sim time goes back; a fault event or detection belongs to the run of the last episode
+published before it (its `wall_time`), or to the next run when its sim time is more than
+RUN_LAG s below that episode's (the sim restarted and the fault was applied again before the new
+run's first episode ended). Bags whose episodes lack sim times (older ones) fall back to wall-clock
+time (a record's `wall_time`, else the bag's receive time). A fault's env step is the env steps of
+the last training episode that ended at or before the switch.
+
+A bag whose writer was killed (no metadata.yaml, or an unclosed storage file) is first recovered by
+winflow_ros.bag_repair into `<out>/recovered_bag` (the bag itself is not changed), and the report
+says what was recovered.
 
 Restarts: a policy that restarts (fresh, or resumed from a checkpoint older than its last episode)
 sends counters that go back. The env-step axis stays monotone: the restarted agent's steps continue
@@ -38,9 +48,11 @@ training episodes; the report says which. The curve shows both.
 from __future__ import annotations
 
 import argparse
+import bisect
 import dataclasses
 import json
 import math
+import shutil
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +74,8 @@ CURVE_PNG = "learning_curve.png"
 REPORT_MD = "report.md"
 SUMMARY_JSON = "summary.json"
 SAMPLED_EPISODES = 20  # training episodes (actions sampled from F) averaged for the sampled return
+RECOVERED_BAG = "recovered_bag"  # analyze's copy of an unclosed bag, in its output folder
+RUN_LAG = 0.5  # s of sim time a fault event may lag the episode published before it (the injector's clock)
 
 
 class BagError(Exception):
@@ -84,6 +98,8 @@ class Episode:
     agent_env_steps: int | None = None  # the record's own counter (env_steps is the bag's monotone axis)
     evaluation_round: int | None = None  # an evaluation episode's round (fixed targets); None in older bags
     spread: float = 0.0  # an evaluation round's std over its episodes (its ret is their mean)
+    sim_time: float | None = None
+    position: float = 0.0  # place on the bag's one time line (place_on_timeline): sim time, else wall time
 
 
 @dataclass(frozen=True)
@@ -104,6 +120,7 @@ class FaultEvent:
     settings: dict
     time: float
     sim_time: float | None
+    position: float = 0.0  # place on the bag's one time line, comparable with Episode.position
 
 
 @dataclass(frozen=True)
@@ -114,6 +131,8 @@ class Detection:
     env_steps: int  # the agent's env steps at the detection, on the bag's env-step axis
     change_step: int
     time: float
+    sim_time: float | None = None
+    position: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -127,6 +146,8 @@ class RunLog:
     pretrain_episodes: int = 0
     restarts: list[Restart] = field(default_factory=list)
     detections: list[Detection] = field(default_factory=list)
+    recovery: str | None = None  # what bag_repair recovered, when the bag was not closed
+    timeline: str = "sim time"  # what orders the records: "sim time", or "wall time" for bags without sim times
 
     @property
     def training_episodes(self) -> list[Episode]:
@@ -197,6 +218,7 @@ def read_bag(bag: Path) -> RunLog:
     episodes: list[Episode] = []
     events: list[FaultEvent] = []
     detections: list[Detection] = []
+    received: list[Episode | FaultEvent | Detection] = []  # in the bag's (receive) order
     skipped = 0
     try:
         with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
@@ -217,6 +239,8 @@ def read_bag(bag: Path) -> RunLog:
                 parse = (_episode if conn in episode_conns else _fault_event if conn in fault_conns
                          else _detection)
                 record = parse(text, receive_time)
+                if record is not None:
+                    received.append(record)
                 if record is None:
                     skipped += 1
                 elif isinstance(record, Episode):
@@ -228,28 +252,97 @@ def read_bag(bag: Path) -> RunLog:
     except BagError:
         raise
     except (AnyReaderError, ReaderError) as error:
-        raise BagError(f"{bag}: not a readable rosbag2 bag: {error}") from None
+        hint = "; it was not closed (a killed recorder?): `reindex` recovers it" if _unclosed(bag) else ""
+        raise BagError(f"{bag}: not a readable rosbag2 bag: {error}{hint}") from None
     except Exception as error:  # noqa: BLE001 - a damaged storage file fails deep in sqlite/mcap code
         raise BagError(f"{bag}: damaged bag ({type(error).__name__}: {error})") from None
+    # A latched topic is sent again to a recorder that restarts: the same record twice is one.
+    seen: set[tuple] = set()
+    received = [r for r in received if not (_identity(r) in seen or seen.add(_identity(r)))]
+    positions, timeline = place_on_timeline(received)
+    placed_records = [dataclasses.replace(r, position=p) for r, p in zip(received, positions)]
+    episodes = [r for r in placed_records if isinstance(r, Episode)]
+    events = sorted((r for r in placed_records if isinstance(r, FaultEvent)), key=lambda e: e.position)
+    detections = [r for r in placed_records if isinstance(r, Detection)]
     # cflownets pretrain episodes are data for G only and not counted in env steps (the curve starts at 0).
-    trained = sorted((e for e in episodes if e.phase != "pretrain"), key=lambda e: e.time)
+    trained = sorted((e for e in episodes if e.phase != "pretrain"), key=lambda e: e.position)
     if not any(not e.evaluation and e.training for e in trained):
         raise BagError(f"{bag}: {EPISODE_TOPIC} holds no valid training episode records beyond pretraining "
                        f"({len(episodes)} pretrain or act-only, {skipped} malformed)")
-    events.sort(key=lambda e: e.time)
     monotone, restarts = monotone_steps(trained)
     # A latched topic is sent again to a recorder that restarts: one detection per (kind, env step).
-    unique = {(d.kind, d.env_steps): d for d in sorted(detections, key=lambda d: d.time)}
-    placed = [dataclasses.replace(d, env_steps=_bag_steps(d.env_steps, d.time, monotone)) for d in unique.values()]
+    unique = {(d.kind, d.env_steps): d for d in sorted(detections, key=lambda d: d.position)}
+    tolerance = 1e-6 if timeline == "sim time" else 1.0
+    placed = [dataclasses.replace(d, env_steps=_bag_steps(d.env_steps, d.position + tolerance, monotone))
+              for d in unique.values()]
     return RunLog(bag=bag, episodes=monotone, fault_events=events, skipped_records=skipped,
                   pretrain_episodes=len(episodes) - len(trained), restarts=restarts,
-                  detections=sorted(placed, key=lambda d: d.env_steps))
+                  detections=sorted(placed, key=lambda d: d.env_steps), timeline=timeline)
 
 
-def _bag_steps(agent_steps: int, time: float, episodes: list[Episode]) -> int:
+def _identity(record: Episode | FaultEvent | Detection) -> tuple:
+    """What makes a record the same one sent twice (a latched topic resent to a restarted recorder)."""
+    if isinstance(record, Episode):
+        return ("episode", id(record))  # episodes are never latched: each one counts
+    return (type(record).__name__, repr(dataclasses.astuple(record)))
+
+
+def _unclosed(bag: Path) -> bool:
+    from winflow_ros.bag_repair import needs_repair
+
+    return bag.is_dir() and needs_repair(bag)
+
+
+def place_on_timeline(records: list[Episode | FaultEvent | Detection]) -> tuple[list[float], str]:
+    """Places on one monotone time line for records in the bag's order, and what orders them.
+
+    "sim time" when every episode carries one (the module docstring says how sim runs are chained),
+    else "wall time". A fault event or detection without a sim time (an older policy) takes the place
+    of the last episode published by its wall time (a detection: within 1 s after it, as it is
+    published just before its episode).
+    """
+    episodes = [r for r in records if isinstance(r, Episode)]
+    if not episodes or any(e.sim_time is None for e in episodes):
+        return [r.time for r in records], "wall time"
+    run_of: dict[int, int] = {}
+    runs, previous = 0, None
+    for episode in episodes:  # one publisher: the bag's order is its order
+        if previous is not None and episode.sim_time < previous - 1e-9:
+            runs += 1
+        run_of[id(episode)], previous = runs, episode.sim_time
+    by_wall = sorted(episodes, key=lambda e: e.time)
+    walls = [e.time for e in by_wall]
+    placed: list[tuple[int, float | None, Episode | None]] = []  # (run, sim time, episode it follows)
+    for record in records:
+        if isinstance(record, Episode):
+            placed.append((run_of[id(record)], record.sim_time, record))
+            continue
+        slack = 1.0 if isinstance(record, Detection) and record.sim_time is None else 0.0
+        index = bisect.bisect_right(walls, record.time + slack) - 1
+        anchor = by_wall[index] if index >= 0 else None
+        run = run_of[id(anchor)] if anchor is not None else 0
+        if (record.sim_time is not None and anchor is not None and run < runs
+                and record.sim_time < anchor.sim_time - RUN_LAG):
+            run += 1
+        placed.append((run, record.sim_time, None if record.sim_time is not None else anchor))
+    ends = [0.0] * (runs + 1)
+    for run, sim_time, _ in placed:
+        if sim_time is not None:
+            ends[run] = max(ends[run], sim_time)
+    offsets = [0.0]
+    for end in ends[:-1]:
+        offsets.append(offsets[-1] + end + 1.0)
+    # Rounded to the microsecond: the policy's stamp * 1e-9 (20.400000000000002) and the injector's
+    # sec + nanosec * 1e-9 (20.4) of one sim instant must compare equal.
+    return [round(offsets[run] + (sim_time if sim_time is not None
+                                  else anchor.sim_time if anchor is not None else 0.0), 6)
+            for run, sim_time, anchor in placed], "sim time"
+
+
+def _bag_steps(agent_steps: int, position: float, episodes: list[Episode]) -> int:
     """A detection's agent env-step count on the bag's monotone axis: that of the last episode with that
-    count at or before its time (restarts shift the axis), else the count itself."""
-    matches = [e.env_steps for e in episodes if e.agent_env_steps == agent_steps and e.time <= time + 1.0]
+    count at or before its place on the time line (restarts shift the axis), else the count itself."""
+    matches = [e.env_steps for e in episodes if e.agent_env_steps == agent_steps and e.position <= position]
     return matches[-1] if matches else agent_steps
 
 
@@ -293,7 +386,7 @@ def _episode(text: str, receive_time: float) -> Episode | None:
                    time=record.wall_time if math.isfinite(record.wall_time) else receive_time,
                    losses={k: v for k, v in record.losses.items() if v is not None},
                    buffer_size=record.buffer_size, evaluation=record.evaluation, training=record.training,
-                   evaluation_round=record.evaluation_round)
+                   evaluation_round=record.evaluation_round, sim_time=record.sim_time)
 
 
 def _fault_event(text: str, receive_time: float) -> FaultEvent | None:
@@ -312,7 +405,8 @@ def _detection(text: str, receive_time: float) -> Detection | None:
     except RecordError:
         return None
     return Detection(kind=record.kind, env_steps=record.env_step, change_step=record.change_step,
-                     time=record.wall_time if math.isfinite(record.wall_time) else receive_time)
+                     time=record.wall_time if math.isfinite(record.wall_time) else receive_time,
+                     sim_time=record.sim_time)
 
 
 def fault_switches(events: list[FaultEvent]) -> list[FaultEvent]:
@@ -326,16 +420,22 @@ def fault_switches(events: list[FaultEvent]) -> list[FaultEvent]:
     return switches
 
 
-def env_steps_at(time: float, episodes: list[Episode]) -> int:
-    """The fault step of a switch at a wall-clock time: env steps of the last training episode that
-    ended by then (0 before the first)."""
-    return max((e.env_steps for e in episodes if e.time <= time), default=0)
+def env_steps_at(position: float, episodes: list[Episode]) -> int:
+    """The fault step of a switch at a place on the time line: env steps of the last training episode that
+    ended by then (before the first: where the first began, 0 unless the bag starts with a resumed agent)."""
+    return max((e.env_steps for e in episodes if e.position <= position), default=first_step(episodes))
+
+
+def first_step(episodes: list[Episode]) -> int:
+    """Env steps where the bag's first training episode began: 0, or a resumed agent's count before it."""
+    return max(0, episodes[0].env_steps - task.EPISODE_STEPS) if episodes else 0
 
 
 def phase_spans(episodes: list[Episode]) -> list[tuple[str, int, int]]:
-    """(phase, first env step, last env step) for each run of consecutive episodes in one phase."""
+    """(phase, first env step, last env step) for each run of consecutive episodes in one phase; the first
+    begins where the bag's first episode began (a bag of a resumed agent does not begin at 0)."""
     spans: list[tuple[str, int, int]] = []
-    start = 0
+    start = first_step(episodes)
     for i, episode in enumerate(episodes):
         if i + 1 == len(episodes) or episodes[i + 1].phase != episode.phase:
             spans.append((episode.phase, start, episode.env_steps))
@@ -352,7 +452,7 @@ def evaluation_rounds(evaluation: list[Episode]) -> list[Episode]:
             rounds.setdefault((episode.env_steps, episode.evaluation_round), []).append(episode)
     return [dataclasses.replace(members[-1], ret=float(np.mean([e.ret for e in members])),
                                 spread=float(np.std([e.ret for e in members])))
-            for members in sorted(rounds.values(), key=lambda members: members[-1].time)]
+            for members in sorted(rounds.values(), key=lambda members: members[-1].position)]
 
 
 
@@ -377,18 +477,18 @@ def summarize(run: RunLog, window: int = 10, tolerance: float = 0.1, final_episo
         size = max(1, round(len(run.evaluation_episodes) / len(rounds)))
         episodes, unit = rounds, "rounds"
         window, final_episodes = max(1, math.ceil(window / size)), max(1, math.ceil(final_episodes / size))
-    times = np.array([e.time for e in episodes])
+    times = np.array([e.position for e in episodes])  # places on the bag's one time line
     returns = np.array([e.ret for e in episodes])
     switches = fault_switches(run.fault_events)
     reports = []
     intact_level: float | None = None  # the level before the first switch: a repair's reference
     for k, event in enumerate(switches):
-        segment_start = switches[k - 1].time if k else -math.inf
-        segment_end = switches[k + 1].time if k + 1 < len(switches) else math.inf
-        pre = returns[(times > segment_start) & (times <= event.time)][-window:]
-        post_mask = (times > event.time) & (times <= segment_end)
+        segment_start = switches[k - 1].position if k else -math.inf
+        segment_end = switches[k + 1].position if k + 1 < len(switches) else math.inf
+        pre = returns[(times > segment_start) & (times <= event.position)][-window:]
+        post_mask = (times > event.position) & (times <= segment_end)
         post, post_steps = returns[post_mask], np.array([e.env_steps for e in episodes])[post_mask]
-        switch_steps = env_steps_at(event.time, training)
+        switch_steps = env_steps_at(event.position, training)
         pre_mean = float(pre.mean()) if len(pre) else None
         if k == 0:
             intact_level = pre_mean
@@ -466,7 +566,11 @@ def plot(run: RunLog, summary: Summary, path: Path) -> None:
     for k, restart in enumerate(run.restarts):
         axes.axvline(restart.env_steps, color="#555555", lw=1.0, ls=":",
                      label="policy restart (counters went back)" if k == 0 else None)
-    axes.axhline(task.ZERO_TORQUE_RETURN, color="#333333", lw=0.8, ls="-.", label="zero torque level")
+    axes.axhline(task.ZERO_TORQUE_RETURN, color="#333333", lw=0.8, ls="-.",
+                 label=f"zero torque, random targets ({task.ZERO_TORQUE_RETURN})")
+    if rounds:  # the rounds' fixed targets are easier for zero torque than the average target
+        axes.axhline(task.ZERO_TORQUE_ROUND_RETURN, color="#8e44ad", lw=0.8, ls="-.",
+                     label=f"zero torque, evaluation targets ({task.ZERO_TORQUE_ROUND_RETURN})")
     segment_ends = [report.env_steps for report in summary.faults[1:]] + [max(steps.max(initial=0), 1)]
     for k, (report, end) in enumerate(zip(summary.faults, segment_ends)):
         if report.threshold is not None:
@@ -525,6 +629,10 @@ def markdown(run: RunLog, summary: Summary, png_name: str) -> str:
         + (f", pretrain episodes (G's data, not counted): {run.pretrain_episodes}" if run.pretrain_episodes else "")
         + (f", skipped malformed records: {run.skipped_records}" if run.skipped_records else ""),
         f"- fault events in bag: {len(run.fault_events)}, fault switches: {len(summary.faults)}",
+        *([f"- recovered from an unclosed bag (its writer was killed): {run.recovery}; read from the copy "
+           f"`{run.bag}`, the bag itself is unchanged"] if run.recovery else []),
+        *(["- the records carry no sim time (an older bag): episodes and fault events are ordered by wall time"]
+          if run.timeline != "sim time" else []),
         *([f"- act-only episodes (training off: argmax of F, nothing stored, not in any figure below): "
            f"{len(run.act_only_episodes)}, mean return {np.mean([e.ret for e in run.act_only_episodes]):.2f}"]
           if run.act_only_episodes else []),
@@ -612,7 +720,7 @@ def summary_record(run: RunLog, summary: Summary) -> dict:
     """
     first = summary.faults[0] if summary.faults else None
     training = run.training_episodes
-    before = [e.ret for e in training if first is None or e.time <= first.event.time][-SAMPLED_EPISODES:]
+    before = [e.ret for e in training if first is None or e.position <= first.event.position][-SAMPLED_EPISODES:]
     return {
         "series": summary.series,
         "steps": max((e.env_steps for e in run.episodes), default=0),
@@ -638,17 +746,71 @@ def summary_record(run: RunLog, summary: Summary) -> dict:
     }
 
 
+def clip_switches(summary: Summary) -> list:
+    """The fault switches as the arm's clip (winflow_ros.clip) shows them: label with settings, env step, time."""
+    from winflow_ros.clip import Switch
+
+    return [Switch(label=_fault_label(r.event), env_steps=r.env_steps, time=r.event.time) for r in summary.faults]
+
+
+RUN_SECTION = "\n## Run\n"  # the main job's section at the end of its report (the command, run.json, logs)
+
+
+def readable_bag(bag: Path, out_dir: Path) -> tuple[Path, str | None]:
+    """The bag to read: `bag` itself, or for an unclosed one (a killed recorder) its copy recovered by
+    bag_repair into out_dir/recovered_bag (replaced if there) and what was recovered. The bag is not changed."""
+    from winflow_ros.bag_repair import RepairError, reindex
+
+    if not _unclosed(bag):
+        return bag, None
+    target = out_dir / RECOVERED_BAG
+    if target.resolve() == bag.resolve():
+        return bag, None  # analyzing the recovered copy itself
+    if target.exists():
+        shutil.rmtree(target)
+    try:
+        recovery = reindex(bag, target)
+    except (RepairError, OSError) as error:
+        raise BagError(f"{bag}: an unclosed bag that cannot be recovered: {error}") from None
+    return target, recovery.describe()
+
+
 def analyze(bag: Path, out_dir: Path, window: int = 10, tolerance: float = 0.1,
-            final_episodes: int = 20, reference_levels: dict[str, float] | None = None) -> tuple[Path, Path, Summary]:
-    """Read the bag, write the PNG, the markdown report and summary.json into out_dir; returns the first two and the summary."""
-    run = read_bag(Path(bag))
+            final_episodes: int = 20, reference_levels: dict[str, float] | None = None,
+            clip: bool = True) -> tuple[Path, Path, Summary]:
+    """Read the bag, write the PNG, the markdown report and summary.json into out_dir; returns the first two and the summary.
+
+    clip: also render the arm before and after each fault switch (winflow_ros.clip) and embed it. A
+    report.md already in out_dir is replaced, its Run section (the main job's) kept.
+    """
+    given = Path(bag)
+    bag, recovery = readable_bag(given, Path(out_dir))
+    try:
+        run = read_bag(bag)
+    except BagError as error:
+        if recovery is None:
+            raise
+        shutil.rmtree(bag, ignore_errors=True)  # the copy is of no use
+        raise BagError(f"{given}: not closed by its writer; {recovery}; but the recovered bag: {error}") from None
+    if recovery is not None:
+        run = dataclasses.replace(run, recovery=recovery)
     summary = summarize(run, window=window, tolerance=tolerance, final_episodes=final_episodes,
                         reference_levels=reference_levels)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     png, report = out_dir / CURVE_PNG, out_dir / REPORT_MD
     plot(run, summary, png)
-    report.write_text(markdown(run, summary, png.name))
+    text = markdown(run, summary, png.name)
+    if clip:
+        from winflow_ros import clip as arm_clip
+
+        result, why_not = arm_clip.write_clip(Path(bag), out_dir, clip_switches(summary))
+        curve = f"![learning curve]({png.name})\n"
+        text = text.replace(curve, curve + "\n" + "\n".join(arm_clip.report_lines(result, why_not)) + "\n", 1)
+    previous = report.read_text() if report.exists() else ""
+    if RUN_SECTION in previous:
+        text = text.rstrip("\n") + "\n" + previous[previous.index(RUN_SECTION):]
+    report.write_text(text)
     atomic_write_bytes(out_dir / SUMMARY_JSON, json.dumps(summary_record(run, summary), indent=2).encode())
     return png, report, summary
 
@@ -661,13 +823,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tolerance", type=float, default=0.1,
                         help="recovered when within this fraction of the pre-fault margin over zero torque")
     parser.add_argument("--final-episodes", type=int, default=20, help="episodes in the final performance")
+    parser.add_argument("--no-clip", dest="clip", action="store_false",
+                        help="no rendered clip of the arm (arm_clip.mp4, arm_clip.png) in the report")
     args = parser.parse_args(argv)
+    out = args.out or args.bag.resolve().parent
+    previous = (out / REPORT_MD).read_text() if (out / REPORT_MD).exists() else None
     try:
-        png, report, summary = analyze(args.bag, args.out or args.bag.resolve().parent, args.window,
-                                       args.tolerance, args.final_episodes)
+        png, report, summary = analyze(args.bag, out, args.window, args.tolerance, args.final_episodes,
+                                       clip=args.clip)
     except (BagError, ValueError) as error:
         print(f"analyze: error: {error}", file=sys.stderr)
         return 2
+    if previous is not None:
+        kept = "; its Run section kept" if RUN_SECTION in previous else ""
+        print(f"replaced the report.md that was in {out}{kept} (--out DIR writes elsewhere)")
     print(f"wrote {png} and {report}")
     print(f"final performance: {summary.final_mean:.2f} ± {summary.final_std:.2f} "
           f"(last {summary.final_count} {summary.series} {summary.unit}); fault switches: {len(summary.faults)}")

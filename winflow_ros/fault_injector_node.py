@@ -62,8 +62,9 @@ class FaultInjectorNode(Node):
 
         self._events_pub = self.create_publisher(String, graph.FAULT_EVENTS.name, qos(graph.FAULT_EVENTS))
         self._client = self.create_client(SetParametersAtomically, f"{sim_node}/set_parameters_atomically")
-        self.create_subscription(Clock, graph.CLOCK.name, self._on_clock,
-                                 QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self._clock_subscription = self.create_subscription(
+            Clock, graph.CLOCK.name, self._on_clock, QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self._clock_publishers: set[bytes] | None = None  # /clock publishers seen on the graph (a new one: a new sim)
         self.create_timer(SYNC_PERIOD, self._sync)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -132,6 +133,12 @@ class FaultInjectorNode(Node):
         self._sim_time = msg.clock.sec + msg.clock.nanosec * 1e-9
         self._check_schedule()
 
+    def _sim_restarted(self) -> None:
+        """A sim that comes back starts healthy: the wanted fault is applied (and published) again."""
+        if self._applied is not None:
+            self.get_logger().info(f"the sim restarted: applying fault {self._desired.name!r} again")
+        self._applied = None
+
     def _check_schedule(self) -> None:
         switch = None if self._sim_time is None else self._schedule.due(self._sim_time)
         if switch is None:
@@ -155,10 +162,17 @@ class FaultInjectorNode(Node):
             self._in_flight = None
             self.get_logger().error(f"{self._client.srv_name} did not answer within {APPLY_TIMEOUT} s; "
                                     f"fault {spec.name!r} not applied, retrying")
-        if any(_same_switch(self._desired, spec) for spec in (self._applied, self._refused)):
-            return
         if not self._client.service_is_ready():
             self._sim_time = None  # a sim that comes back starts its clock anew: wait for its /clock
+            self._sim_restarted()
+        publishers = {bytes(info.endpoint_gid) for info in
+                      self.get_publishers_info_by_topic(self._clock_subscription.topic_name)}
+        if self._clock_publishers and publishers - self._clock_publishers:
+            self._sim_time = None  # a killed sim's entry can linger on the graph while its successor is there
+            self._sim_restarted()
+        self._clock_publishers = publishers
+        if any(_same_switch(self._desired, spec) for spec in (self._applied, self._refused)):
+            return
         if self._sim_time is None:
             # Not a failure: the sim is starting (or restarting). The fault is applied, with its sim time,
             # once its parameter service and /clock are there.

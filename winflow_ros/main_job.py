@@ -9,7 +9,8 @@ every publisher, so the bag holds the run from its first message. The policy tra
 (warm-up, then dual training); at `--fault-at` of the budget the job switches the fault through the
 fault injector's parameter service (as `ros2 param set` does). At `--steps` env steps it saves the
 agent, stops every process (SIGINT, wait, SIGKILL) and writes the report from the bag. Output:
-<out>/bag (rosbag2, MCAP), <out>/learning_curve.png, <out>/report.md, <out>/logs/*.log,
+<out>/bag (rosbag2, MCAP), <out>/learning_curve.png, <out>/report.md, <out>/arm_clip.mp4 and .png (the
+arm before and after the fault; --no-clip: none), <out>/tensorboard (--tensorboard), <out>/logs/*.log,
 <out>/run.json (the command and every node command line) and <out>/checkpoints/winflow_policy.ckpt
 (the final agent; periodic ones on the way). docs/policy.md has the details.
 """
@@ -40,6 +41,7 @@ from winflow_common.graph import EpisodeRecord, FaultEventRecord, ServiceError, 
 from winflow_common.processes import StopRequest, catch_stop_signals, start_process_group, stop_process_group
 from winflow_ros.analysis import BagError, analyze
 from winflow_ros.flownets.config import VARIANTS, WINFlowNetsConfig
+from winflow_ros.progress import Progress, duration
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "winflow_ros"
@@ -238,8 +240,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "(default: config/policy.yaml's); --variant, --seed and --warmup-steps still apply")
     parser.add_argument("--seed", type=int, default=0, help="seed of the policy and the sim")
     parser.add_argument("--out", type=Path, help="output directory (default: runs/<date_time>)")
-    parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of this run (default: 201 + pid %% 30)")
+    parser.add_argument("--domain-id", type=int,
+                        help="ROS_DOMAIN_ID of this run (default: the exported ROS_DOMAIN_ID, else 201 + pid %% 30)")
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage")
+    parser.add_argument("--no-clip", dest="clip", action="store_false",
+                        help="no rendered clip of the arm before and after the fault in the report")
+    parser.add_argument("--tensorboard", action="store_true",
+                        help="the policy writes TensorBoard scalars to <out>/tensorboard (tensorboard --logdir ...)")
     args = parser.parse_args(argv)
     if args.steps < 50:
         parser.error("--steps must be at least one episode (50)")
@@ -253,14 +260,26 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.warmup_steps = default_warmup(args.steps)
     if args.warmup_steps < 0:
         parser.error("--warmup-steps must be >= 0")
+    args.domain_source = "--domain-id"
     if args.domain_id is None:
-        args.domain_id = 201 + os.getpid() % 30
+        args.domain_id, args.domain_source = default_domain(os.environ.get("ROS_DOMAIN_ID"))
     if not 0 <= args.domain_id <= 232:
-        parser.error("--domain-id must lie in 0..232")
+        parser.error(f"the ROS domain ({args.domain_source}: {args.domain_id}) must lie in 0..232")
     args.out = args.out or Path("runs") / datetime.now().strftime("%Y%m%d_%H%M%S")
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
         parser.error(f"--out {args.out} exists and is not an empty folder; choose a new one")
     return args
+
+
+def default_domain(exported: str | None) -> tuple[int, str]:
+    """The run's ROS domain without --domain-id, and why: the exported ROS_DOMAIN_ID (a ROS user's own
+    choice), else one of 201..230 from the pid, apart from other runs and from the default domain 0."""
+    if exported is not None and exported.strip():
+        try:
+            return int(exported), "the exported ROS_DOMAIN_ID"
+        except ValueError:
+            return 201 + os.getpid() % 30, f"the exported ROS_DOMAIN_ID {exported!r} is no number: 201 + pid % 30"
+    return 201 + os.getpid() % 30, "no ROS_DOMAIN_ID exported: 201 + pid % 30"
 
 
 def repository_relative(command: list[str]) -> str:
@@ -295,14 +314,33 @@ class PhaseClock:
         return (episode.env_steps - steps) / (now - started) if now > started else None
 
 
-def _progress(episode: dict, steps: int, rate: float | None) -> str:
+# Dual training runs several times slower than the warm-up (uniform actions, G trains alone): measured
+# 350 vs 44-63 env steps/s (README) and 115 vs 14 beside other jobs, so about 1/7 of the warm-up's rate.
+DUAL_SLOWDOWN = 7.0
+
+
+def whole_run_eta(episode: EpisodeRecord, steps: int, warmup_steps: int, rate: float) -> tuple[float, str]:
+    """Seconds left in the whole run at the current phase's rate, and what the estimate rests on.
+
+    In the warm-up the dual steps still to come are counted at rate / DUAL_SLOWDOWN; in dual training
+    at the dual rate (which includes the evaluation rounds' time).
+    """
+    left = max(0, steps - episode.env_steps)
+    if episode.phase == "dual":
+        return left / rate, "at the dual-phase rate"
+    warmup_left = min(left, max(0, warmup_steps - episode.env_steps))
+    dual_left = left - warmup_left
+    return (warmup_left / rate + dual_left * DUAL_SLOWDOWN / rate,
+            f"dual phase estimated at 1/{DUAL_SLOWDOWN:g} of this rate")
+
+
+def _progress(episode: EpisodeRecord, steps: int, rate: float | None, warmup_steps: int = 0) -> str:
     losses = " ".join(f"{k} {v:.3g}" for k, v in episode.losses.items() if v is not None and k.endswith("loss"))
     if not rate:
         pace = "rate: measuring"
     else:
-        eta = (steps - episode.env_steps) / rate
-        # Warm-up trains G only: the dual phase after it is slower, so its ETA is a lower bound.
-        pace = f"{rate:.0f} steps/s ({episode.phase}) | eta {'>= ' if episode.phase != 'dual' else ''}{eta:.0f} s"
+        eta, basis = whole_run_eta(episode, steps, warmup_steps, rate)
+        pace = f"{rate:.0f} steps/s ({episode.phase}) | eta {duration(eta)} for the whole run ({basis})"
     return (f"[main_job] {episode.env_steps}/{steps} env steps | episode {episode.episode} | "
             f"phase {episode.phase}{' (evaluation)' if episode.evaluation else ''} | "
             f"return {episode.episode_return:.2f} | {losses} | {pace}")
@@ -325,7 +363,8 @@ def run(args: argparse.Namespace) -> int:
         "fault_injector": {},
         "policy": {**args.learning_overrides,
                    "mode": "lockstep", "variant": args.variant, "seed": args.seed, "warmup_steps": args.warmup_steps,
-                   "checkpoint_dir": out / "checkpoints", "checkpoint_every_episodes": CHECKPOINT_EVERY},
+                   "checkpoint_dir": out / "checkpoints", "checkpoint_every_episodes": CHECKPOINT_EVERY,
+                   **({"tensorboard_dir": out / "tensorboard"} if args.tensorboard else {})},
     }
     children = {spec.key: Child(spec.key, node_command(spec.module, configs / spec.params_file, overrides[spec.key]),
                                 logs / f"{spec.key}.log") for spec in graph.NODES}
@@ -337,7 +376,7 @@ def run(args: argparse.Namespace) -> int:
         "fault_step": fault_step, "variant": args.variant, "seed": args.seed, "domain_id": args.domain_id,
         "nodes": {name: repository_relative(child.command) for name, child in children.items()},
     }, indent=2))
-    print(f"[main_job] ROS_DOMAIN_ID={args.domain_id}, output {out}; {args.steps} env steps, warm-up "
+    print(f"[main_job] ROS_DOMAIN_ID={args.domain_id} ({args.domain_source}), output {out}; {args.steps} env steps, warm-up "
           f"{args.warmup_steps}, variant {args.variant}, "
           + (f"fault {args.fault} at {fault_step} env steps" if fault_step is not None else "no fault"))
 
@@ -388,7 +427,7 @@ def run(args: argparse.Namespace) -> int:
     if not bag.exists():
         return status or 1
     try:
-        png, report, summary = analyze(bag, out)
+        png, report, summary = analyze(bag, out, clip=args.clip)
     except BagError as error:
         print(f"[main_job] error: no report: {error}", file=sys.stderr)
         return status or 1
@@ -418,6 +457,7 @@ def train(args: argparse.Namespace, monitor: Monitor, children: list[Child], fau
     """Follow the policy's episodes; switch the fault at fault_step; return once --steps are done."""
     last_progress = last_episode_time = time.monotonic()
     clock = PhaseClock()
+    display = Progress("main_job")
     switched = confirmed = False
     seen = 0
     while True:
@@ -429,19 +469,21 @@ def train(args: argparse.Namespace, monitor: Monitor, children: list[Child], fau
         if switched and not confirmed and any(e.fault == args.fault for e in monitor.fault_events):
             confirmed = True
             event = next(e for e in monitor.fault_events if e.fault == args.fault)
-            print(f"[main_job] fault_events: {args.fault!r} applied at sim time {event.sim_time}")
+            print(f"{display.line_break}[main_job] fault_events: {args.fault!r} applied at sim time {event.sim_time}")
         if len(monitor.episodes) > seen:
             seen, last_episode_time = len(monitor.episodes), now
             latest = monitor.episodes[-1]
             done = latest.env_steps >= args.steps
             rate = clock.rate(latest, now)
-            if seen % 10 == 0 or now - last_progress > PROGRESS_PERIOD or done:
-                print(_progress(latest, args.steps, rate), flush=True)
+            if display.terminal or seen % 10 == 0 or now - last_progress > PROGRESS_PERIOD or done:
+                display.show(_progress(latest, args.steps, rate, args.warmup_steps), latest.env_steps / args.steps)
                 last_progress = now
+            if done and display.terminal:
+                print(flush=True)  # the bar's line ends
             if fault_step is not None and not switched and latest.env_steps >= fault_step:
                 monitor.set_fault(args.fault)
                 switched = True
-                print(f"[main_job] fault {args.fault!r} switched on at {latest.env_steps} env steps")
+                print(f"{display.line_break}[main_job] fault {args.fault!r} switched on at {latest.env_steps} env steps")
             if done:
                 if switched and not confirmed:
                     raise RunError(f"the switch to {args.fault!r} never appeared on fault_events")

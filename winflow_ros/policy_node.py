@@ -26,11 +26,12 @@ from rcl_interfaces.srv import SetParameters
 from std_srvs.srv import Trigger
 
 from winflow_common import graph
-from winflow_common.graph import AdaptationRecord, EpisodeRecord, qos
+from winflow_common.graph import AdaptationRecord, EpisodeRecord, FaultEventRecord, RecordError, qos
 from winflow_common.node_main import InvalidParameterError, spin_node
 from winflow_ros import task
 from winflow_ros.flownets import RUNTIME_FIELDS, CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig
 from winflow_ros.online import CONFIG_FIELDS, OnlineLoop, OnlineSettings, agent_summary, fitting_agent
+from winflow_ros.telemetry import RunTelemetry
 
 NODE_NAME = graph.NODE["policy"].name
 MODES = ("lockstep", "realtime")
@@ -83,6 +84,11 @@ class PolicyNode(Node):
         # A seeded reset (an evaluation episode's fixed target) sets the sim's seed parameter first.
         self._sim_parameters_client = self.create_client(SetParameters, f"{self._param('sim_node')}/set_parameters")
         self._reset_future: Future | None = None
+        self._telemetry: RunTelemetry | None = None
+        if self._param("tensorboard_dir"):
+            self._telemetry = RunTelemetry(Path(os.path.expandvars(self._param("tensorboard_dir"))).expanduser())
+            self.create_subscription(String, graph.FAULT_EVENTS.name, self._on_fault_event, qos(graph.FAULT_EVENTS))
+            self.get_logger().info(f"TensorBoard scalars to {self._telemetry.log_dir}")
         self._loop = OnlineLoop(self._initial_agent(settings.checkpoint_path), settings, self)
 
         for topic, msg_type in zip(STATE_TOPICS, (JointState, PointStamped, PointStamped)):
@@ -97,7 +103,8 @@ class PolicyNode(Node):
         agent = self._loop.agent
         self.get_logger().info(
             f"{self._param('mode')} mode, variant {self._config.variant}, seed {self._config.seed}, "
-            f"phase {agent.phase}, training {agent.training}; resets via {self._reset_client.srv_name}")
+            f"phase {agent.phase}, training {agent.training}, matmul precision {agent.precision} "
+            f"({self._config.matmul_precision}); resets via {self._reset_client.srv_name}")
 
     # ---- parameters -------------------------------------------------------------------------
 
@@ -118,6 +125,9 @@ class PolicyNode(Node):
         self.declare_parameter("checkpoint_dir", "", ParameterDescriptor(
             description=f"directory of {CHECKPOINT_FILE} for ~/save_checkpoint, ~/load_checkpoint, periodic "
                         "checkpoints and resuming; empty: $ROS_HOME/<namespace>/<node name> (~/.ros/winflow_policy)"))
+        self.declare_parameter("tensorboard_dir", "", ParameterDescriptor(
+            description="write TensorBoard scalars (returns, losses, learning rate, phase, faults, detections; "
+                        "winflow_ros/telemetry.py) into this directory; empty: none", read_only=True))
         self.declare_parameter("resume", True, ParameterDescriptor(
             description=f"at start, continue from {CHECKPOINT_FILE} in checkpoint_dir when there is one; "
                         "false: always start a new agent", read_only=True))
@@ -259,12 +269,25 @@ class PolicyNode(Node):
         if training_return is not None:
             self._return_pub.publish(Float64(data=training_return))  # training returns only
         self._episode_pub.publish(String(data=record.to_json()))
+        if self._telemetry is not None:
+            self._telemetry.episode(record)
 
     def publish_phase(self, phase: str) -> None:
         self._phase_pub.publish(String(data=phase))
+        if self._telemetry is not None:
+            self._telemetry.phase(phase)
 
     def publish_adaptation(self, record: AdaptationRecord) -> None:
         self._adaptation_pub.publish(String(data=record.to_json()))
+        if self._telemetry is not None:
+            self._telemetry.adaptation(record)
+
+    def _on_fault_event(self, msg: String) -> None:
+        """Fault switches (the fault injector's) into the TensorBoard log, at the agent's env steps."""
+        try:
+            self._telemetry.fault_event(FaultEventRecord.from_json(msg.data))
+        except RecordError as error:
+            self.get_logger().warning(f"malformed fault event not logged to TensorBoard: {error}")
 
     def log(self, level: str, message: str) -> None:
         # One call site per severity: rclpy's logger refuses a call site whose severity changes.
@@ -312,7 +335,10 @@ class PolicyNode(Node):
         self._diagnostics_pub.publish(array)
 
     def stop_training(self) -> None:
+        """Before the node goes: the training thread stops, the TensorBoard log is written out."""
         self._loop.stop()
+        if self._telemetry is not None:
+            self._telemetry.close()
 
 
 def main(args: list[str] | None = None) -> None:

@@ -31,6 +31,7 @@ winflow_policy:
     checkpoint_dir: ""              # directory of winflow_policy.ckpt; empty: $ROS_HOME/winflow_policy (~/.ros/...)
     checkpoint_every_episodes: 0    # periodic checkpoint every N trained episodes; 0: only on ~/save_checkpoint
     resume: true                    # at start, continue from the checkpoint in checkpoint_dir if there is one
+    tensorboard_dir: ""             # TensorBoard scalars (returns, losses, phase, faults, detections) here; empty: none
     eval_every_episodes: 20         # an evaluation round after every N dual-phase training episodes; 0: never
     eval_episodes: 5                # a round: argmax of F on the fixed targets of sim seeds eval_seed + i, not stored
     eval_seed: 1000000              # the benchmark's evaluation seed: a round's targets are its first evaluation episodes

@@ -21,6 +21,12 @@ ZERO_TORQUE_RETURN = -11.8
 # Evaluation episode i resets with EVAL_SEED + i: the same targets for every run, offline (the
 # benchmark's 10 evaluation episodes) and online (the policy node's evaluation rounds, the first 5 of them).
 EVAL_SEED = 1_000_000
+# Zero torque on those fixed targets (test_task.py re-measures both): the benchmark's 10 evaluation
+# episodes (the -10.4 of its tables and the README) and the online evaluation rounds' 5 targets. Their
+# targets lie nearer the arm's rest pose than the reset distribution's average, so both sit above
+# ZERO_TORQUE_RETURN, which the report draws and measures recovery against.
+ZERO_TORQUE_EVAL_RETURN = -10.43  # EVAL_SEED + 0..9
+ZERO_TORQUE_ROUND_RETURN = -8.70  # EVAL_SEED + 0..4
 OBSERVATION_SIZE = 10
 ACTION_SIZE = N_ACTUATORS  # one normalised torque per joint
 

@@ -133,6 +133,9 @@ def sweep_parser() -> argparse.ArgumentParser:
                         help="run each run as a Ray task on this cluster (host:port, ray://host:port or auto) instead")
     parser.add_argument("--checkpoint-interval", type=_non_negative_float, default=300.0,
                         help="seconds between a WINFlowNets run's resume checkpoints, taken at evaluations (default 300)")
+    parser.add_argument("--tensorboard", action="store_true",
+                        help="write each run's scalars (evaluation and training returns, losses, fault switch, "
+                        "detections) to OUT/tensorboard/<run>/ as it goes: tensorboard --logdir OUT/tensorboard")
     parser.add_argument("--quick", action="store_true",
                         help="smoke-test preset: 1 seed, 2000 + 1000 steps, eval every 250, short warm-up/pretrain")
     _add_metric_options(parser)
@@ -230,7 +233,8 @@ def run_main(argv: Sequence[str]) -> int:
     specs = _plan(args, options, _flownets_base(args, options, parser), parser)
     store = ResultStore(args.out)
     try:
-        outcome = run_sweep(specs, store, args.workers, args.ray_address, args.checkpoint_interval, settings, _log)
+        outcome = run_sweep(specs, store, args.workers, args.ray_address, args.checkpoint_interval, settings, _log,
+                            tensorboard=args.tensorboard)
     except SweepError as error:
         print(f"benchmark: error: {error}", file=sys.stderr)
         return 2

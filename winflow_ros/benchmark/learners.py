@@ -33,6 +33,9 @@ from winflow_ros.flownets import CheckpointError, WINFlowNetsAgent, WINFlowNetsC
 from winflow_ros.gym_env import ReacherFaultEnv
 
 SB3_ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO, "ddpg": DDPG}
+# on_episode(env_steps after the episode, its return, the learner's loss and rate values): a training
+# episode's end, for the run's TensorBoard log (benchmark.tensorboard).
+EpisodeHook = Callable[[int, float, dict[str, float | None]], None]
 
 
 class SB3Policy:
@@ -73,7 +76,8 @@ class FlowNetsLearner:
     def set_fault(self, fault: str) -> None:
         self._env.set_fault(fault)
 
-    def train(self, phase: Phase, eval_every: int, on_boundary: Callable[[int], None]) -> None:
+    def train(self, phase: Phase, eval_every: int, on_boundary: Callable[[int], None],
+              on_episode: EpisodeHook | None = None) -> None:
         """Episodes until phase.end; on_boundary(step) after each eval_every env steps of the phase."""
         agent = self.agent
         reset_seed: int | None = derived_seed(self._spec.seed, agent.env_steps)
@@ -82,6 +86,8 @@ class FlowNetsLearner:
             result = trainer.run_episode(self._env, agent, training=True, seed=reset_seed)
             if result.phase == "dual":
                 self._sampled_returns.append(result.episode_return)
+            if on_episode is not None:
+                on_episode(agent.env_steps, result.episode_return, result.losses)
             reset_seed = None
             if agent.env_steps >= next_boundary:
                 on_boundary(agent.env_steps)
@@ -132,17 +138,29 @@ class BoundaryCallback(BaseCallback):
     on_boundary gets the boundary's step k.
     On-policy learners are stopped at the phase end: PPO collects whole 2048-step rollouts and would
     otherwise overshoot the budget (the unfinished rollout is not trained on).
+    on_episode, if given, gets each finished training episode with the model's latest `train/` logger
+    values (its losses after the last update).
     """
 
-    def __init__(self, phase: Phase, eval_every: int, on_boundary: Callable[[int], None], stop_at_end: bool) -> None:
+    def __init__(self, phase: Phase, eval_every: int, on_boundary: Callable[[int], None], stop_at_end: bool,
+                 on_episode: EpisodeHook | None = None) -> None:
         super().__init__()
         self._phase = phase
         self._eval_every = eval_every
         self._on_boundary = on_boundary
         self._stop_at_end = stop_at_end
+        self._on_episode = on_episode
+        self._episode_return = 0.0
         self.pending: int | None = None  # step of a boundary not yet handled
 
     def _on_step(self) -> bool:
+        if self._on_episode is not None:
+            self._episode_return += float(self.locals["rewards"][0])
+            if self.locals["dones"][0]:
+                values = {name.split("/", 1)[1]: value for name, value in self.model.logger.name_to_value.items()
+                          if name.startswith("train/")}
+                self._on_episode(self.num_timesteps, self._episode_return, values)
+                self._episode_return = 0.0
         if self.pending is not None:
             step, self.pending = self.pending, None
             self._on_boundary(step)
@@ -189,14 +207,16 @@ class SB3Learner:
     def set_fault(self, fault: str) -> None:
         self._vec_env.env_method("set_fault", fault)
 
-    def train(self, phase: Phase, eval_every: int, on_boundary: Callable[[int], None]) -> None:
+    def train(self, phase: Phase, eval_every: int, on_boundary: Callable[[int], None],
+              on_episode: EpisodeHook | None = None) -> None:
         """One learn() call to phase.end, starting from generators and an env reset seeded by (seed, step)."""
         self.model.set_random_seed(derived_seed(self._spec.seed, self.env_steps))
         # learn() resets the env only when it holds no last observation; force that reset, so the
         # phase starts from the seeded reset whether the model ran on or was loaded from a checkpoint.
         self.model._last_obs = None  # noqa: SLF001 - SB3 has no public way to request the reset
         callback = BoundaryCallback(
-            phase, eval_every, on_boundary, stop_at_end=not isinstance(self.model, OffPolicyAlgorithm)
+            phase, eval_every, on_boundary, stop_at_end=not isinstance(self.model, OffPolicyAlgorithm),
+            on_episode=on_episode,
         )
         self.model.learn(total_timesteps=phase.end - self.env_steps, reset_num_timesteps=False, callback=callback)
         if callback.pending is not None:
@@ -282,7 +302,8 @@ class Learner(Protocol):
 
     def set_fault(self, fault: str) -> None: ...
 
-    def train(self, phase: Phase, eval_every: int, on_boundary: Callable[[int], None]) -> None: ...
+    def train(self, phase: Phase, eval_every: int, on_boundary: Callable[[int], None],
+              on_episode: EpisodeHook | None = None) -> None: ...
 
     def save(self, directory: Path, tag: str) -> list[str]: ...
 

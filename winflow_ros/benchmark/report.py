@@ -5,8 +5,11 @@ given sample-efficiency settings, and writes report/report.md with:
 - Table 1 (normal condition): Model | Final Performance | Sample Efficiency,
 - Table 2 (fault conditions): AD and Reduced ROM, Final Perf. / Sample Eff. each,
 - a per-run details table,
-and report/curves_<condition>.png (mean over seeds, 95% bootstrap interval over seeds shaded, the
-zero-torque and uniform-random levels of the same evaluation episodes as reference lines),
+and report/curves_<condition>.png (mean over seeds, the bootstrap interval of the seed mean shaded, the
+zero-torque and uniform-random levels of the same evaluation episodes as reference lines; a fault
+condition's curve is the whole run, normal phase then fault phase, with the fault switch and the flow
+methods' detections marked; the main panel's y-range fits the curves after the warm-up, whose lower
+values are clipped and marked, and a narrow panel shows the whole range),
 report/ablation_normal.png (CFlowNets vs the WINFlowNets variants) and
 report/ci_width_winflownets.png (the paper's CI-width-over-time figure).
 
@@ -62,10 +65,39 @@ class CurveGroup:
     ci_widths: np.ndarray    # (seeds, points) 2 std / sqrt(n) of each point
     seeds: tuple[int, ...]
     summaries: tuple[dict[str, Any], ...]
+    run_steps: np.ndarray      # run env steps of every evaluation, both phases (the switch's step twice)
+    run_means: np.ndarray      # (seeds, run points)
+    run_ci_widths: np.ndarray  # (seeds, run points)
 
     @property
     def band(self) -> metrics.SeedBand:
         return metrics.seed_band(self.means)
+
+    @property
+    def run_band(self) -> metrics.SeedBand:
+        return metrics.seed_band(self.run_means)
+
+    @property
+    def switch_step(self) -> int | None:
+        """The run env step of the fault switch (None for the normal condition)."""
+        spec = self.summaries[0]["spec"]
+        return None if self.condition == "normal" else int(spec["normal_steps"])
+
+    @property
+    def warmup_steps(self) -> int:
+        """Env steps before the method learns from its own actions: WINFlowNets' uniform warm-up,
+        CFlowNets' pretraining transitions, SB3's learning_starts (0 where the method has none)."""
+        config = self.summaries[0].get("method_config") or {}
+        if self.method == "cflownets":
+            return int(config.get("pretrain_steps") or 0)
+        if self.method in ("winflownets", "winflownets_v2"):
+            return int(config.get("warmup_steps") or 0)
+        return int(config.get("learning_starts") or 0)
+
+    def detection_steps(self) -> list[tuple[int, str]]:
+        """(run env step, kind) of every seed's fault-monitor detections (empty for methods without one)."""
+        return [(int(record["env_step"]), str(record.get("kind", "change")))
+                for summary in self.summaries for record in (summary.get("detections") or [])]
 
     def table_metrics(self, settings: metrics.SampleEfficiencySettings) -> dict[str, Any]:
         return metrics.curve_metrics(self.steps, self.band.mean, settings)
@@ -95,6 +127,8 @@ def load_groups(store: ResultStore, log: Callable[[str], None]) -> dict[tuple[st
                 continue
             kept.append(run)
         curves = [_measured(run) for run in kept]
+        whole = [([r["step"] for r in run.records], [r["eval_mean"] for r in run.records],
+                  [r["ci_width"] for r in run.records]) for run in kept]
         groups[key] = CurveGroup(
             method=key[0],
             condition=key[1],
@@ -103,6 +137,9 @@ def load_groups(store: ResultStore, log: Callable[[str], None]) -> dict[tuple[st
             ci_widths=np.asarray([curve[2] for curve in curves]),
             seeds=tuple(run.summary["seed"] for run in kept),
             summaries=tuple(run.summary for run in kept),
+            run_steps=np.asarray(whole[0][0], dtype=np.int64),
+            run_means=np.asarray([curve[1] for curve in whole]),
+            run_ci_widths=np.asarray([curve[2] for curve in whole]),
         )
     return groups
 
@@ -221,18 +258,19 @@ def table_details(groups: dict[tuple[str, str], CurveGroup], settings: metrics.S
     return "\n".join(lines)
 
 
-def _x_label(condition: str) -> str:
-    return "env steps" if condition == "normal" else "env steps since the fault switch"
-
-
-def _plot_group(axes: plt.Axes, group: CurveGroup, label: str) -> None:
-    band = group.band
-    line = axes.plot(group.steps, band.mean, label=f"{label} (n={band.n_seeds})")[0]
+def _band_limits(band: metrics.SeedBand, ci_widths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The shaded band: the seeds' bootstrap interval, or one seed's own evaluation CI (2 std / sqrt(n))."""
     if band.lower is not None:
-        axes.fill_between(group.steps, band.lower, band.upper, color=line.get_color(), alpha=0.2)
-    else:  # one seed: shade that run's own evaluation CI (2 std / sqrt(n))
-        half = group.ci_widths[0] / 2.0
-        axes.fill_between(group.steps, band.mean - half, band.mean + half, color=line.get_color(), alpha=0.2)
+        return band.lower, band.upper
+    half = ci_widths[0] / 2.0
+    return band.mean - half, band.mean + half
+
+
+def _plot_group(axes: plt.Axes, steps: np.ndarray, band: metrics.SeedBand, ci_widths: np.ndarray, label: str,
+                color: str) -> None:
+    axes.plot(steps, band.mean, color=color, lw=1.6, label=f"{label} (n={band.n_seeds})")
+    lower, upper = _band_limits(band, ci_widths)
+    axes.fill_between(steps, lower, upper, color=color, alpha=0.2, lw=0)
 
 
 def _save_figure(figure: plt.Figure, path: Path) -> None:
@@ -242,35 +280,84 @@ def _save_figure(figure: plt.Figure, path: Path) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
+def fitted_range(groups: list[CurveGroup], fit_from: int, zero_torque: float) -> tuple[float, float]:
+    """The main panel's y-range: every band after env step fit_from and the zero-torque level, with a margin."""
+    lows, highs = [zero_torque], [zero_torque]
+    for group in groups:
+        lower, upper = _band_limits(group.run_band, group.run_ci_widths)
+        late = group.run_steps > fit_from
+        if not late.any():
+            late = group.run_steps == group.run_steps.max()
+        lows.append(float(lower[late].min()))
+        highs.append(float(upper[late].max()))
+    low, high = min(lows), max(highs)
+    margin = max(0.5, 0.08 * (high - low))
+    return low - margin, min(high + margin, 0.0) if high <= 0 else high + margin
+
+
+def fit_start(groups: list[CurveGroup]) -> int:
+    """Env step after which the y-range is fitted: the longest warm-up of the methods shown, and at least
+    the first tenth of the normal phase (where a method without warm-up is still far from its level)."""
+    normal_steps = int(groups[0].summaries[0]["spec"]["normal_steps"])
+    return max([group.warmup_steps for group in groups] + [normal_steps // 10])
+
+
 def plot_curves(groups: dict[tuple[str, str], CurveGroup], condition: str, methods: list[str], title: str, path: Path,
                 references: dict[str, float]) -> None:
-    """Left: the whole curve (warm-up included); right, the main panel: the trained part, its y-range from
-    the curves (their bands) after the first tenth of the budget and the zero-torque level, up to 0
-    (the best return)."""
-    figure, (whole, trained) = plt.subplots(1, 2, figsize=(10, 4.5), gridspec_kw={"width_ratios": [1, 2.6]})
-    for method in methods:
-        for axes in (whole, trained):
-            _plot_group(axes, groups[method, condition], METHOD_LABELS[method])
+    """Right, the main panel: the curves over the run's env steps (a fault condition: the normal phase, the
+    switch, the fault phase), the y-range fitted to them after the warm-up (values below clipped, marked
+    at the bottom edge), the fault switch and each seed's fault-monitor detections marked. Left: the
+    whole range, warm-up included."""
+    chosen = [groups[method, condition] for method in methods]
+    colors = {method: f"C{METHOD_ORDER.index(method)}" for method in methods}
+    figure, (whole, main) = plt.subplots(1, 2, figsize=(11, 5), gridspec_kw={"width_ratios": [1, 3]})
+    for method, group in zip(methods, chosen, strict=True):
+        for axes in (whole, main):
+            _plot_group(axes, group.run_steps, group.run_band, group.run_ci_widths, METHOD_LABELS[method], colors[method])
     styles = {"zero torque": ("#333333", "-."), "uniform random": ("#999999", ":")}
-    for axes in (whole, trained):
+    for axes in (whole, main):
         for label, level in references.items():
             color, style = styles[label]
             axes.axhline(level, color=color, ls=style, lw=1.0, label=f"{label} ({level:.1f})")
         axes.grid(alpha=0.3)
-        axes.set_xlabel(_x_label(condition))
-    lows = [references["zero torque"]]
-    for method in methods:
-        group = groups[method, condition]
-        late = group.steps >= 0.1 * group.steps.max()
-        band = group.band
-        lower = band.lower if band.lower is not None else band.mean - group.ci_widths[0] / 2.0
-        lows.append(float(np.min(lower[late])))
-    trained.set_ylim(min(lows) - 0.5, 0.0)
-    episodes = groups[methods[0], condition].summaries[0]["spec"]["eval_episodes"]
+        axes.set_xlabel("env steps")
+    start = fit_start(chosen)
+    low, high = fitted_range(chosen, start, references["zero torque"])
+    main.set_ylim(low, high)
+    clipped = False
+    for method, group in zip(methods, chosen, strict=True):
+        below = group.run_band.mean < low
+        if below.any():
+            clipped = True
+            main.plot(group.run_steps[below], np.full(int(below.sum()), low), "v", color=colors[method], ms=6,
+                      clip_on=False, zorder=5)
+    switch = chosen[0].switch_step
+    if switch is not None:
+        fault = CONDITION_FAULTS[condition]
+        for axes in (whole, main):
+            axes.axvline(switch, color="#c0392b", lw=1.5, ls="--")
+        main.annotate(f"fault switch: {fault}", (switch, 1.0), xycoords=("data", "axes fraction"), xytext=(-3, -4),
+                      textcoords="offset points", rotation=90, va="top", ha="right", fontsize=8, color="#c0392b")
+    marked: set[str] = set()
+    for method, group in zip(methods, chosen, strict=True):
+        for step, kind in group.detection_steps():
+            marker = "v" if kind == "change" else "^"
+            label = f"{METHOD_LABELS[method]}: {'change' if kind == 'change' else 'repair'} detected (a seed)"
+            main.plot([step], [0.93], marker, color=colors[method], ms=7, mec="black", mew=0.5,
+                      transform=main.get_xaxis_transform(), clip_on=False, zorder=6,
+                      label=None if label in marked else label)
+            marked.add(label)
+    warmup = max(group.warmup_steps for group in chosen)
+    notes = [f"y-range fitted after env step {start:,} ("
+             + ("warm-up)" if start == warmup else "first tenth of the normal phase)")]
+    if clipped:
+        notes.append("▼: lower values, clipped (left: all)")
+    main.set_xlabel("env steps\n" + "; ".join(notes), fontsize=9)
+    episodes = chosen[0].summaries[0]["spec"]["eval_episodes"]
     whole.set_ylabel(f"average return ({episodes} deterministic episodes)")
-    whole.set_title("whole curve (warm-up included)", fontsize=9)
-    trained.set_title(title, fontsize=9)
-    trained.legend(fontsize=7, loc="lower right")
+    whole.set_title("whole range (warm-up included)", fontsize=9)
+    main.set_title(title, fontsize=9)
+    main.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.17), ncol=3)  # below: the curves stay clear
     figure.tight_layout()
     _save_figure(figure, path)
 
@@ -315,7 +402,11 @@ def write_report(out_dir: str | Path, settings: metrics.SampleEfficiencySettings
     faults = table_faults(groups, settings)
     if faults:
         sections += ["## Table 2: faulty environments", faults]
-    sections.append("## Learning curves")
+    sections += ["## Learning curves", "Mean over seeds of each evaluation, over the run's env steps (a fault "
+                 "condition: the normal phase, the fault switch (red dashed line), the fault phase; its table entries "
+                 "count from the switch). The right panel's y-range fits the curves after the warm-up; lower values are "
+                 "clipped and marked ▼ on its bottom edge, and the left panel shows the whole range. Triangles at the "
+                 "top: each seed's fault-monitor detections (flow methods)."]
     references = {}
     for condition, label in CONDITION_LABELS.items():
         methods = _ordered({method for method, cond in groups if cond == condition})

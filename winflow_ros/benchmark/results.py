@@ -6,6 +6,7 @@ Layout under the output folder:
     runs/<run_id>.json         summary: spec, metrics, timing; written last, so its presence marks
                                a completed run
     checkpoints/<run_id>/      resume state of a run in progress (removed when the run completes)
+    tensorboard/<run_id>/      TensorBoard scalars of the run (with --tensorboard; benchmark.tensorboard)
     report/                    tables and plots (benchmark report)
 
 A run counts as complete only if its JSON parses, has this schema, names the same spec as asked
@@ -60,7 +61,7 @@ def _csv_value(value: Any) -> Any:
     if value is None:
         return ""
     if isinstance(value, float):
-        return repr(value)  # round-trips exactly
+        return repr(float(value))  # round-trips exactly (float(): a numpy scalar's repr is np.float64(...))
     return value
 
 
@@ -120,6 +121,8 @@ def build_summary(result: dict[str, Any], settings: metrics.SampleEfficiencySett
         "evaluations": len(records),
         "env_steps": result["env_steps"],
         "counters": result["counters"],
+        # The flow methods' fault monitor records (env_step: the run's env step); null for methods without one.
+        "detections": result.get("detections"),
         "timing": result["timing"],
         "versions": result["versions"],
     }
@@ -154,6 +157,13 @@ class ResultStore:
 
     def checkpoint_dir(self, run_id: str) -> Path:
         return self.checkpoints_dir / run_id
+
+    @property
+    def tensorboard_root(self) -> Path:
+        return self.out_dir / "tensorboard"
+
+    def tensorboard_dir(self, run_id: str) -> Path:
+        return self.tensorboard_root / run_id
 
     def write_run(self, summary: dict[str, Any], records: list[dict[str, Any]]) -> None:
         """CSV first, JSON last: a crash in between leaves no JSON, so the run is redone."""

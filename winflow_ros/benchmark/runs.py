@@ -15,6 +15,7 @@ import json
 import pickle
 import platform
 import shutil
+import sys
 import time
 import zipfile
 from collections.abc import Callable, Sequence
@@ -32,6 +33,7 @@ from winflow_ros.benchmark import metrics
 from winflow_ros.benchmark.learners import Learner, learner_class
 from winflow_ros.benchmark.results import atomic_write_text
 from winflow_ros.benchmark.spec import Phase, RunSpec
+from winflow_ros.benchmark.tensorboard import RunBoard
 from winflow_ros.flownets import CheckpointError, trainer
 from winflow_ros.gym_env import make_env
 
@@ -58,6 +60,7 @@ class _Run:
         checkpoint_interval_s: float,
         progress: Callable[[str], None],
         normal_phase_to: Sequence[tuple[RunSpec, Path]] = (),
+        tensorboard_dir: Path | None = None,
     ) -> None:
         self.spec = spec
         self.normal_phase_to = list(normal_phase_to)
@@ -76,6 +79,10 @@ class _Run:
         self._phase: Phase | None = None
         self.learner: Learner = self._restore_or_create()
         self.timing.sessions += 1
+        self.board: RunBoard | None = None
+        self._detections_written = 0
+        if tensorboard_dir is not None:
+            self._open_board(tensorboard_dir)
 
     # ------------------------------------------------------------ checkpoints
     def _restore_or_create(self) -> Learner:
@@ -160,6 +167,40 @@ class _Run:
             if not (directory / "state.json").exists():
                 self._write_checkpoint(directory, spec, normal_records)
 
+    # ------------------------------------------------------------ TensorBoard
+    def _open_board(self, directory: Path) -> None:
+        """A fresh run starts an empty log; a resumed one purges what was written after its checkpoint,
+        or, where its log is missing (a run handed its normal phase by another), writes what it inherited."""
+        step = self.learner.env_steps
+        if self.resumed_from_step is None:
+            shutil.rmtree(directory, ignore_errors=True)
+            self.board = RunBoard(directory)
+            return
+        inherited = not RunBoard.has_events(directory)
+        self.board = RunBoard(directory, purge_step=None if inherited else step + 1)
+        if not inherited:
+            self._detections_written = len(self.learner.detections() or [])
+            return
+        for phase in self.spec.phases():  # a switch at this very step is written by execute() unless evaluated
+            evaluated = any(r["phase"] == phase.name and r["phase_step"] == 0 for r in self.records)
+            if phase.start < step or (phase.start == step and evaluated):
+                self.board.fault(phase.start, phase.fault)
+        for record in self.records:
+            self.board.evaluation(record)
+        self._write_detections()
+        if self.normal_phase_from:
+            self.board.note(f"normal phase trained by {self.normal_phase_from}: its training scalars are in "
+                            f"that run's folder", step)
+
+    def _write_detections(self) -> None:
+        detections = self.learner.detections() or []
+        for record in detections[self._detections_written:]:
+            self.board.detection(record)
+        self._detections_written = len(detections)
+
+    def _on_episode(self, env_step: int, episode_return: float, values: dict[str, float | None]) -> None:
+        self.board.episode(env_step, episode_return, values)
+
     # ------------------------------------------------------------ evaluation
     def _timing_now(self) -> _Timing:
         """Accumulated timing including the current session so far."""
@@ -186,6 +227,10 @@ class _Run:
             "wall_time_s": self._timing_now().wall_s,
         }
         self.records.append(record)
+        if self.board is not None:
+            self.board.evaluation(record)
+            self._write_detections()
+            self.board.flush()  # what a killed worker loses: the episodes since the last evaluation
         self._report_progress(record)
 
     def _report_progress(self, record: dict[str, Any]) -> None:
@@ -220,10 +265,16 @@ class _Run:
             self.learner.set_fault(phase.fault)
             self.eval_env.set_fault(phase.fault)
             if self.learner.env_steps == phase.start and not evaluated_start:
+                if self.board is not None:
+                    self.board.fault(phase.start, phase.fault)
                 self._evaluate(phase.start)
                 if phase.start > 0:
                     self._checkpoint()  # the fault switch: a clean boundary for every learner
-            self.learner.train(phase, self.spec.eval_every, self._on_boundary)
+            self.learner.train(phase, self.spec.eval_every, self._on_boundary,
+                               None if self.board is None else self._on_episode)
+        if self.board is not None:
+            self._write_detections()
+            self.board.close()
         timing = self._timing_now()
         train_s = max(timing.wall_s - timing.eval_s - timing.checkpoint_s, 1e-9)
         return {
@@ -269,13 +320,15 @@ def execute_run(
     checkpoint_dir: str | None,
     checkpoint_interval_s: float = 300.0,
     progress: Callable[[str], None] | None = None,
+    tensorboard_dir: str | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) one spec in this process with one torch thread; returns its raw result.
 
     The result holds the spec, the evaluation records, the method's hyperparameters and timing;
     the sweep adds the metrics and writes the files. Progress lines go to `progress` (default: stdout).
+    With tensorboard_dir, the run's scalars are written there as it goes (benchmark.tensorboard).
     """
-    (result,) = execute_chain([spec_dict], [checkpoint_dir], checkpoint_interval_s, progress)
+    (result,) = execute_chain([spec_dict], [checkpoint_dir], checkpoint_interval_s, progress, [tensorboard_dir])
     return result
 
 
@@ -284,6 +337,7 @@ def execute_chain(
     checkpoint_dirs: Sequence[str | None],
     checkpoint_interval_s: float = 300.0,
     progress: Callable[[str], None] | None = None,
+    tensorboard_dirs: Sequence[str | None] | None = None,
 ) -> list[dict[str, Any]]:
     """Run specs one after another in this process; later runs start from an earlier one's normal phase.
 
@@ -295,17 +349,23 @@ def execute_chain(
     if len({spec.normal_phase_key for spec in specs}) > 1:
         raise ValueError("a chain's runs must share their normal phase: " + ", ".join(spec.run_id for spec in specs))
     directories = [None if directory is None else Path(directory) for directory in checkpoint_dirs]
-    report = progress or (lambda line: print(line, flush=True))
+    boards = [None if board is None else Path(board) for board in (tensorboard_dirs or [None] * len(specs))]
+    report = progress or _print_line
     results = []
-    for index, (spec, directory) in enumerate(zip(specs, directories, strict=True)):
+    for index, (spec, directory, board) in enumerate(zip(specs, directories, boards, strict=True)):
         result = _finished_result(spec, directory)
         if result is None:
             later = [(s, d) for s, d in zip(specs[index + 1:], directories[index + 1:]) if d is not None]
-            result = _Run(spec, directory, checkpoint_interval_s, report, later).execute()
+            result = _Run(spec, directory, checkpoint_interval_s, report, later, board).execute()
             if directory is not None:
                 atomic_write_text(directory / "result.json", json.dumps(result))
         results.append(result)
     return results
+
+
+def _print_line(line: str) -> None:
+    """A worker's progress line; on a terminal it first erases the sweep's progress bar (redrawn below it)."""
+    print(("\r\033[K" if sys.stdout.isatty() else "") + line, flush=True)
 
 
 def _finished_result(spec: RunSpec, directory: Path | None) -> dict[str, Any] | None:

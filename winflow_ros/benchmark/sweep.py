@@ -27,6 +27,9 @@ from winflow_ros.benchmark import metrics
 from winflow_ros.benchmark.results import ResultStore, build_summary
 from winflow_ros.benchmark.runs import execute_chain
 from winflow_ros.benchmark.spec import RunSpec
+from winflow_ros.progress import Progress, duration
+
+REDRAW_S = 1.0  # s between two redraws of the sweep's progress bar on a terminal (its elapsed time and ETA)
 
 # Rough training cost per env step on one core of the 2-core development machine (ms), only to
 # start the longest runs first, so that the pool does not end with one long run on one core.
@@ -149,8 +152,14 @@ def run_sweep(
     checkpoint_interval_s: float,
     settings: metrics.SampleEfficiencySettings,
     log: Callable[[str], None],
+    tensorboard: bool = False,
 ) -> SweepOutcome:
-    """Run every spec not yet complete; write each run's CSV + JSON as it finishes."""
+    """Run every spec not yet complete; write each run's CSV + JSON as it finishes.
+
+    A progress bar (plain lines when stdout is not a terminal) counts the runs done of those to do,
+    with their rate and the ETA of the whole sweep at that rate. With tensorboard, each run writes
+    its scalars into store.tensorboard_dir(run_id) as it goes.
+    """
     ids = [spec.run_id for spec in specs]
     if len(set(ids)) != len(ids):
         raise SweepError("the sweep lists a run twice")
@@ -168,8 +177,11 @@ def run_sweep(
         f"[sweep] {len(todo)} run(s) to do, {len(done)} already complete; running on {where}"
         + (f"; {shared} run(s) start from another run's normal phase" if shared else "")
     )
+    if tensorboard:
+        log(f"[sweep] TensorBoard scalars of each run: tensorboard --logdir {store.tensorboard_root}")
     executor = _RayExecutor(ray_address) if ray_address else _local_executor(min(workers, len(chains)))
     started = time.perf_counter()
+    bar = Progress("sweep")
     try:
         futures = {
             executor.submit(
@@ -177,35 +189,92 @@ def run_sweep(
                 [spec.to_dict() for spec in chain],
                 [str(store.checkpoint_dir(spec.run_id)) for spec in chain],
                 checkpoint_interval_s,
+                None,
+                [str(store.tensorboard_dir(spec.run_id)) if tensorboard else None for spec in chain],
             ): chain
             for chain in chains
         }
-        for future in concurrent.futures.as_completed(futures):
-            chain = futures[future]
-            try:
-                results = future.result()
-            except Exception as error:  # noqa: BLE001 - one failed chain must not stop the others
-                for spec in chain:
-                    outcome.failed[spec.run_id] = f"{type(error).__name__}: {error}"
-                    log(f"[sweep] FAILED {spec.run_id}: {type(error).__name__}: {error}")
-                continue
-            for spec, result in zip(chain, results, strict=True):
-                summary = build_summary(result, settings)
-                store.write_run(summary, result["records"])
-                outcome.completed.append(spec.run_id)
-                run_metrics = summary["metrics"]
-                efficiency = run_metrics["sample_efficiency_steps"]
-                finished = len(outcome.completed) + len(outcome.failed)
-                log(
-                    f"[sweep] done {finished}/{len(todo)} {spec.run_id}: final {run_metrics['final_mean']:.2f}"
-                    f" ± {run_metrics['final_std']:.2f}, sample efficiency "
-                    f"{'not stabilised' if efficiency is None else f'{efficiency} steps'},"
-                    f" {summary['timing']['env_steps_per_s']:.0f} env steps/s;"
-                    f" sweep elapsed {time.perf_counter() - started:.0f}s"
-                )
+        pending = set(futures)
+        while pending:
+            finished, pending = concurrent.futures.wait(
+                pending, timeout=REDRAW_S if bar.terminal else None, return_when=concurrent.futures.FIRST_COMPLETED
+            )
+            for future in finished:
+                _collect(future, futures[future], store, settings, outcome, len(todo), started, _above(bar, log))
+            done = len(outcome.completed) + len(outcome.failed)
+            if finished or bar.terminal:  # plain: one line per finished chain
+                bar.show(sweep_line(done, len(todo), time.perf_counter() - started, len(outcome.failed)),
+                         done / len(todo))
+        if bar.terminal:
+            bar.stream.write("\n")
     except KeyboardInterrupt:
+        if bar.terminal:
+            bar.stream.write("\n")
         executor.shutdown(wait=False, cancel_futures=True)
         log("[sweep] interrupted; run the same command again to resume")
         raise
     executor.shutdown(wait=True)
     return outcome
+
+
+def sweep_line(done: int, total: int, elapsed_s: float, failed: int = 0) -> str:
+    """`[sweep] 2/6 runs done | 3.1 runs/h | eta 1 h 17 min for the whole sweep (...)`.
+
+    Rate and ETA count whole runs at the rate so far: the longest runs start first (LPT), so the
+    first to finish are long ones and the ETA errs long."""
+    line = f"[sweep] {done}/{total} runs done" + (f" ({failed} failed)" if failed else "")
+    if done == 0 or elapsed_s <= 0:
+        return f"{line} | {duration(elapsed_s)} elapsed, no run finished yet (no ETA)"
+    per_s = done / elapsed_s
+    rate = (f"{per_s:.2f} runs/s" if per_s >= 1 else f"{per_s * 60:.2f} runs/min" if per_s * 60 >= 1
+            else f"{per_s * 3600:.2f} runs/h")
+    if done >= total:
+        return f"{line} | {rate} | {duration(elapsed_s)} for the whole sweep"
+    return (f"{line} | {rate} | eta {duration((total - done) / per_s)} for the whole sweep "
+            f"(at the rate so far; {duration(elapsed_s)} elapsed)")
+
+
+def _above(bar: Progress, log: Callable[[str], None]) -> Callable[[str], None]:
+    """log, on a terminal after erasing the bar's line (the next update redraws it below)."""
+    if not bar.terminal:
+        return log
+
+    def above(line: str) -> None:
+        bar.stream.write("\r\033[K")
+        log(line)
+
+    return above
+
+
+def _collect(
+    future: concurrent.futures.Future,
+    chain: list[RunSpec],
+    store: ResultStore,
+    settings: metrics.SampleEfficiencySettings,
+    outcome: SweepOutcome,
+    total: int,
+    started: float,
+    log: Callable[[str], None],
+) -> None:
+    """Write the finished chain's runs (or record its failure) and log one line per run."""
+    try:
+        results = future.result()
+    except Exception as error:  # noqa: BLE001 - one failed chain must not stop the others
+        for spec in chain:
+            outcome.failed[spec.run_id] = f"{type(error).__name__}: {error}"
+            log(f"[sweep] FAILED {spec.run_id}: {type(error).__name__}: {error}")
+        return
+    for spec, result in zip(chain, results, strict=True):
+        summary = build_summary(result, settings)
+        store.write_run(summary, result["records"])
+        outcome.completed.append(spec.run_id)
+        run_metrics = summary["metrics"]
+        efficiency = run_metrics["sample_efficiency_steps"]
+        finished = len(outcome.completed) + len(outcome.failed)
+        log(
+            f"[sweep] done {finished}/{total} {spec.run_id}: final {run_metrics['final_mean']:.2f}"
+            f" ± {run_metrics['final_std']:.2f}, sample efficiency "
+            f"{'not stabilised' if efficiency is None else f'{efficiency} steps'},"
+            f" {summary['timing']['env_steps_per_s']:.0f} env steps/s;"
+            f" sweep elapsed {time.perf_counter() - started:.0f}s"
+        )
