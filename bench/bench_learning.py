@@ -42,7 +42,7 @@ from winflow_ros import task  # noqa: E402
 from winflow_ros.gym_env import make_env  # noqa: E402
 from winflow_ros.analysis import SAMPLED_EPISODES  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
-from winflow_ros.flownets.networks import matmul_precision  # noqa: E402
+from winflow_ros.flownets.networks import NATIVE_BF16_FLAGS, cpu_flags, matmul_precision, resolve_precision  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
 
@@ -131,6 +131,9 @@ def bench_throughput(args: argparse.Namespace) -> None:
           f"K={config.flow_actions}, batches of {batch} x {config.flow_updates_per_episode} flow updates/episode, "
           f"{config.retrieval_updates_per_episode} G updates/episode, F {config.flow_layers}x{config.flow_hidden}, "
           f"G {config.retrieval_layers}x{config.retrieval_hidden}")
+    precision = resolve_precision(config.matmul_precision)
+    native = "yes" if NATIVE_BF16_FLAGS & cpu_flags() else "no"
+    print(f"matmul_precision {config.matmul_precision} -> {precision} on this CPU (native bf16 products: {native})")
     warm = flow_steps_per_second(config, args.warmup_steps, seed=0)
     print(f"  WINFlowNets warm-up phase : {warm:8.1f} env steps/s over {args.warmup_steps} steps")
     dual = dual_steps_per_second(config, warmup=1000, steps=args.dual_steps, seed=0)
@@ -138,14 +141,15 @@ def bench_throughput(args: argparse.Namespace) -> None:
     sac = sac_steps_per_second(args.sac_steps, seed=0)
     print(f"  SB3 SAC (defaults)        : {sac:8.1f} env steps/s over {args.sac_steps} steps after learning_starts")
     print(f"  ratio dual / SAC          : {dual / sac:8.2f}")
-    if config.matmul_precision != "ieee":
+    # The other precision on this CPU: what `auto` chose against (bf16 is emulated without native units).
+    other = "ieee" if precision == "bf16" else "bf16"
+    alternative = dual_steps_per_second(config.replace(matmul_precision=other), warmup=1000, steps=args.dual_steps, seed=0)
+    print(f"  WINFlowNets dual, {other:4s}   : {alternative:8.1f} env steps/s; ratio to SAC {alternative / sac:.2f}")
+    if precision == "bf16":
         # The same reduced-precision matrix products given to SAC: how much of the ratio is that setting.
-        ieee = dual_steps_per_second(config.replace(matmul_precision="ieee"), warmup=1000, steps=args.dual_steps, seed=0)
-        print(f"  WINFlowNets dual, ieee    : {ieee:8.1f} env steps/s (matmul_precision ieee: full float32)")
-        with matmul_precision(config.matmul_precision):
+        with matmul_precision("bf16"):
             sac_same = sac_steps_per_second(args.sac_steps, seed=0)
-        print(f"  SB3 SAC, {config.matmul_precision} matmuls      : {sac_same:8.1f} env steps/s")
-        print(f"  ratio at equal precision  : {dual / sac_same:8.2f} ({config.matmul_precision}), {ieee / sac:.2f} (ieee)")
+        print(f"  SB3 SAC, bf16 matmuls     : {sac_same:8.1f} env steps/s; ratio at equal precision {dual / sac_same:.2f}")
 
 
 # ------------------------------------------------------------------------------------ latency

@@ -46,7 +46,7 @@ _precision_saved = ""
 
 @contextmanager
 def matmul_precision(precision: str) -> Iterator[None]:
-    """float32 matrix products inside the block at `precision` (oneDNN, PyTorch's CPU backend).
+    """float32 matrix products inside the block at `precision` (oneDNN, PyTorch's CPU backend; "auto" as resolve_precision).
 
     "bf16" rounds the factors to bfloat16 and accumulates in float32 (relative error about 2.5e-3 per
     product; at flow_beta 100 that moves the sampler's probabilities noticeably, so a policy's figures
@@ -58,6 +58,7 @@ def matmul_precision(precision: str) -> Iterator[None]:
     for the same precision (matmul_precision is fixed for a running agent).
     """
     global _precision_users, _precision_saved
+    precision = resolve_precision(precision)
     settings = torch.backends.mkldnn.matmul
     with _precision_lock:
         if _precision_users == 0:
