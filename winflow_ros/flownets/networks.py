@@ -7,6 +7,7 @@ the arithmetic is that of one Linear over the concatenation, without building th
 """
 from __future__ import annotations
 
+import functools
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -15,13 +16,16 @@ import torch
 from torch import nn
 
 MATMUL_PRECISIONS = ("auto", "bf16", "ieee")
-# CPU flags (Linux /proc/cpuinfo) of native bfloat16 matrix products; without them oneDNN emulates bf16
-# and it costs about twice float32 (docs/benchmarks.md, "Precision by CPU").
+# CPU flags (Linux /proc/cpuinfo) of native bfloat16 matrix products; without them bf16 buys nothing: it
+# cost twice float32 on an avx512f Xeon and ran as float32 on an AMD EPYC (docs/benchmarks.md, "Precision by CPU").
 NATIVE_BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
 
 
+@functools.lru_cache(maxsize=None)
 def cpu_flags(cpuinfo: str = "/proc/cpuinfo") -> frozenset[str]:
-    """The flags of the first CPU listed in cpuinfo; empty where there is no such file (not Linux)."""
+    """The flags of the first CPU listed in cpuinfo; empty where there is no such file (not Linux).
+
+    Read once per path: matmul_precision("auto") resolves through it on every call."""
     try:
         with open(cpuinfo, encoding="utf-8") as stream:
             for line in stream:
