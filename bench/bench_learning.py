@@ -141,7 +141,7 @@ def bench_throughput(args: argparse.Namespace) -> None:
     sac = sac_steps_per_second(args.sac_steps, seed=0)
     print(f"  SB3 SAC (defaults)        : {sac:8.1f} env steps/s over {args.sac_steps} steps after learning_starts")
     print(f"  ratio dual / SAC          : {dual / sac:8.2f}")
-    # The other precision on this CPU: what `auto` chose against (bf16 is emulated without native units).
+    # The other precision on this CPU: what `auto` chose against (docs/benchmarks.md, "Precision by CPU").
     other = "ieee" if precision == "bf16" else "bf16"
     alternative = dual_steps_per_second(config.replace(matmul_precision=other), warmup=1000, steps=args.dual_steps, seed=0)
     print(f"  WINFlowNets dual, {other:4s}   : {alternative:8.1f} env steps/s; ratio to SAC {alternative / sac:.2f}")

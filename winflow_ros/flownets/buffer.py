@@ -178,11 +178,15 @@ class EpisodeReplayBuffer:
         """
         index = self._sample_index(count, rng, recent, recent_count)[:, None]
         ends = self.episode_end[index]
-        has_next = ~ends & ((index + 1) % self.capacity != self._next)
+        has_next = self._goes_on(index)
         batch = self._gather(index, has_next, terminal=ends, mask=np.ones_like(ends), recent=recent)
         if nstep == 1:
             return batch
         return dataclasses.replace(batch, **self._continuation(index, has_next, nstep - 1))
+
+    def _goes_on(self, index: np.ndarray) -> np.ndarray:
+        """Whether the transition at index is followed by a stored one of its episode (not its end, not the newest)."""
+        return ~self.episode_end[index] & ((index + 1) % self.capacity != self._next)
 
     def _continuation(self, index: np.ndarray, has_next: np.ndarray, steps: int) -> dict[str, np.ndarray]:
         """The n-step fields of TrajectoryBatch for the transitions at index: `steps` more rewards at most."""
@@ -194,7 +198,7 @@ class EpisodeReplayBuffer:
             future[..., step] = np.where(going, self.reward[following], 0.0)
             taken += going
             last = np.where(going, following, last)
-            going = going & ~self.episode_end[last] & ((last + 1) % self.capacity != self._next)
+            going = going & self._goes_on(last)
         bootstrap_action = np.where(going[..., None], self.action[(last + 1) % self.capacity], 0.0).astype(np.float32)
         return {"future_reward": future, "future_steps": taken, "bootstrap_obs": self.next_obs[last],
                 "bootstrap_action": bootstrap_action, "bootstrap_has_next": going,
