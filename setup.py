@@ -25,11 +25,11 @@ setup(
     entry_points={
         "console_scripts": [
             "sim_node = sim_bridge.sim_node:main",
-            "fault_injector = winflow_ros.fault_injector_node:main",
-            "policy_node = winflow_ros.policy_node:main",
-            "recorder = winflow_ros.recorder_node:main",
+            "fault_injector = winflow_ros.nodes.fault_injector_node:main",
+            "policy_node = winflow_ros.nodes.policy_node:main",
+            "recorder = winflow_ros.nodes.recorder_node:main",
             "analyze = winflow_ros.analysis:main",
-            "reindex = winflow_ros.bag_repair:main",
+            "reindex = winflow_ros.bags.bag_repair:main",
             "benchmark = winflow_ros.benchmark.cli:main",
         ],
     },

@@ -29,13 +29,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_learning import default_config, paired_difference, parse_config  # noqa: E402
-from winflow_ros import task  # noqa: E402
+from winflow_ros.env import task  # noqa: E402
 from winflow_ros.benchmark import metrics  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
 from winflow_ros.benchmark.spec import DEFAULT_EVAL_SEED, derived_seed  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
-from winflow_ros.gym_env import make_env  # noqa: E402
+from winflow_ros.env.gym_env import make_env  # noqa: E402
 
 EVAL_EPISODES = 10
 

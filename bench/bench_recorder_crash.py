@@ -86,7 +86,7 @@ def one_run(repo: Path, storage: str, seconds: float, work: Path, domain: int) -
     seen: list[tuple[float, int]] = []
     node.create_subscription(JointState, "joint_states", lambda m: seen.append((time.time(), _stamp_ns(m.header))), 100)
     logs = [open(work / f"{name}_{storage}.log", "wb") for name in ("recorder", "sim")]
-    recorder = subprocess.Popen([sys.executable, "-m", "winflow_ros.recorder_node", "--ros-args", "-p",
+    recorder = subprocess.Popen([sys.executable, "-m", "winflow_ros.nodes.recorder_node", "--ros-args", "-p",
                                  f"output:={bag}", "-p", f"storage:={storage}"], cwd=repo, env=env, stdout=logs[0],
                                 stderr=subprocess.STDOUT, start_new_session=True)  # cwd: -m imports from there
     sim = None
@@ -116,7 +116,7 @@ def one_run(repo: Path, storage: str, seconds: float, work: Path, domain: int) -
     wanted = {stamp for t, stamp in seen if started <= t <= killed_at - LOSS_WINDOW}
     as_left, newest, error = bag_stamps(bag)
     copy = work / f"reindexed_{storage}"
-    result = subprocess.run([sys.executable, "-m", "winflow_ros.bag_repair", str(bag), "--out", str(copy)],
+    result = subprocess.run([sys.executable, "-m", "winflow_ros.bags.bag_repair", str(bag), "--out", str(copy)],
                             env=dict(env, PYTHONPATH=str(REPO_ROOT)), capture_output=True, text=True, timeout=120)
     reindexed = bag_stamps(copy)[0] if result.returncode == 0 else set()
     files = {p.name: p.stat().st_size for p in bag.iterdir()} if bag.exists() else {}

@@ -30,7 +30,7 @@ def stop_seconds(repo: Path, bag: Path) -> tuple[float, int, int]:
     from std_msgs.msg import String
 
     env = dict(os.environ, PYTHONPATH=str(repo), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    recorder = subprocess.Popen([sys.executable, "-m", "winflow_ros.recorder_node", "--ros-args", "-p",
+    recorder = subprocess.Popen([sys.executable, "-m", "winflow_ros.nodes.recorder_node", "--ros-args", "-p",
                                  f"output:={bag}"], cwd=repo, env=env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
     node = rclpy.create_node("recorder_stop_bench")

@@ -31,11 +31,11 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from winflow_ros.gym_env import make_env  # noqa: E402
+from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.trainer import run_episode  # noqa: E402
 from winflow_ros.main_job import Child, node_command, run_environment  # noqa: E402
-from winflow_ros.policy_node import CONFIG_FIELDS  # noqa: E402
+from winflow_ros.nodes.policy_node import CONFIG_FIELDS  # noqa: E402
 
 CONFIG = REPO / "config"
 EPISODE_STEPS = 50
@@ -105,7 +105,7 @@ def ros_run(probe: Probe, env: dict[str, str], logs: Path, mode: str, policy: di
               logs / f"sim_{mode}.log"),
         # No greedy evaluation episodes: every measured episode is one the offline trainer also runs.
         # A new agent every time, whatever checkpoint the default checkpoint_dir holds.
-        Child("policy", node_command("winflow_ros.policy_node", CONFIG / "policy.yaml",
+        Child("policy", node_command("winflow_ros.nodes.policy_node", CONFIG / "policy.yaml",
                                      {"mode": mode, "eval_every_episodes": 0, "resume": False, **policy}),
               logs / f"policy_{mode}.log"),
     ]

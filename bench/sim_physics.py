@@ -17,7 +17,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sim_bridge.faults import FaultSpec  # noqa: E402
-from winflow_ros.gym_env import ReacherFaultEnv  # noqa: E402
+from winflow_ros.env.gym_env import ReacherFaultEnv  # noqa: E402
 from sim_bridge.physics import ReacherPhysics  # noqa: E402
 
 

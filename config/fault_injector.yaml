@@ -1,4 +1,4 @@
-# Parameters of the fault_injector node (winflow_ros/fault_injector_node.py); reference: docs/nodes.md.
+# Parameters of the fault_injector node (winflow_ros/nodes/fault_injector_node.py); reference: docs/nodes.md.
 #   ros2 run winflow_ros fault_injector --ros-args --params-file config/fault_injector.yaml
 #   ros2 param set /fault_injector fault actuator_damage
 fault_injector:

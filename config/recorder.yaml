@@ -1,4 +1,4 @@
-# Parameters of the recorder node (winflow_ros/recorder_node.py); reference: docs/policy.md.
+# Parameters of the recorder node (winflow_ros/nodes/recorder_node.py); reference: docs/policy.md.
 #   ros2 run winflow_ros recorder --ros-args --params-file config/recorder.yaml -p output:=runs/bag1
 recorder:
   ros__parameters:

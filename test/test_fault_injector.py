@@ -47,7 +47,7 @@ def graph(logs):
     sim_args = ["--ros-args", "--params-file", str(SIM_CONFIG), "-p", "republish_period:=0.2"]
     injector_args = ["--ros-args", "--params-file", str(INJECTOR_CONFIG)]
     with node_process("sim_bridge.sim_node", sim_args, log_path=logs / "sim.log") as sim_process, \
-            node_process("winflow_ros.fault_injector_node", injector_args,
+            node_process("winflow_ros.nodes.fault_injector_node", injector_args,
                          log_path=logs / "injector.log") as injector, \
             ros_node("test_fault_injector") as node:
         driver = SimDriver(node)
@@ -215,7 +215,7 @@ def test_without_its_sim_the_injector_waits_and_publishes_nothing(graph, logs):
     log = logs / "orphan.log"
     args = ["--ros-args", "-r", "__node:=orphan_injector", "-r", "fault_events:=orphan/fault_events",
             "-p", "sim_node:=no_such_sim"]
-    with node_process("winflow_ros.fault_injector_node", args, log_path=log):
+    with node_process("winflow_ros.nodes.fault_injector_node", args, log_path=log):
         orphan_events = FaultEvents(driver.node, "orphan/fault_events")
         [result] = driver.set_parameters("orphan_injector", {"fault": "actuator_damage"})
         assert result.successful  # the wanted fault is taken, and applied once the sim appears
@@ -231,7 +231,7 @@ def test_the_start_up_fault_is_applied_once_the_sim_appears(graph, logs):
     driver, _ = graph
     namespace = ["-r", "__ns:=/late_start", "-r", "/clock:=/late_start/clock"]
     injector_log = logs / "late_injector.log"
-    with node_process("winflow_ros.fault_injector_node", ["--ros-args", *namespace, "-p", "fault:=actuator_damage"],
+    with node_process("winflow_ros.nodes.fault_injector_node", ["--ros-args", *namespace, "-p", "fault:=actuator_damage"],
                       log_path=injector_log) as injector:
         events = FaultEvents(driver.node, "/late_start/fault_events")
         wait_until(lambda: driver.node.count_publishers("/late_start/fault_events") > 0, 20, driver.spin,
@@ -258,7 +258,7 @@ def test_a_restarted_sim_gets_the_fault_again(graph, logs):
     driver, _ = graph
     namespace = ["-r", "__ns:=/sim_restart", "-r", "/clock:=/sim_restart/clock"]
     injector_log = logs / "restart_injector.log"
-    with node_process("winflow_ros.fault_injector_node", ["--ros-args", *namespace, "-p", "fault:=actuator_damage"],
+    with node_process("winflow_ros.nodes.fault_injector_node", ["--ros-args", *namespace, "-p", "fault:=actuator_damage"],
                       log_path=injector_log):
         events = FaultEvents(driver.node, "/sim_restart/fault_events")
         for generation in range(2):

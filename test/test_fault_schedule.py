@@ -2,7 +2,7 @@
 import pytest
 
 from sim_bridge.faults import FaultError
-from winflow_ros.fault_schedule import FaultSchedule, ScheduledSwitch, parse_entry, parse_schedule
+from winflow_ros.control.fault_schedule import FaultSchedule, ScheduledSwitch, parse_entry, parse_schedule
 
 DT = 0.02
 

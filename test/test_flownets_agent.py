@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from winflow_ros.gym_env import make_env
+from winflow_ros.env.gym_env import make_env
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
 from winflow_ros.flownets.trainer import evaluate, run_episode
 

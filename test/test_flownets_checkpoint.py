@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from winflow_ros.gym_env import make_env
+from winflow_ros.env.gym_env import make_env
 from winflow_ros.flownets import CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig
 from winflow_ros.flownets import checkpoint as checkpoint_module
 from winflow_ros.flownets.trainer import run_episode

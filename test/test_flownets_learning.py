@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from winflow_ros.gym_env import make_env
+from winflow_ros.env.gym_env import make_env
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
 from winflow_ros.flownets.trainer import run_episode
 

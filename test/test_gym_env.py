@@ -5,8 +5,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from sim_bridge.faults import FaultError, FaultSpec
-from winflow_ros.gym_env import ReacherFaultEnv, make_env
-from winflow_ros.task import EPISODE_STEPS
+from winflow_ros.env.gym_env import ReacherFaultEnv, make_env
+from winflow_ros.env.task import EPISODE_STEPS
 
 
 def assert_same_observation(ours: np.ndarray, theirs: np.ndarray) -> None:

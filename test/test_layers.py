@@ -12,10 +12,10 @@ PACKAGES = ("winflow_common", "sim_bridge", "winflow_ros")  # bottom to top
 ROS_MODULES = ("rclpy", "rcl_interfaces", "std_msgs", "sensor_msgs", "geometry_msgs", "std_srvs",
                "diagnostic_msgs", "rosgraph_msgs", "builtin_interfaces")
 # Modules that hold a core (no ROS client library) by the design's rule: cores below, nodes as adapters.
-ROS_FREE = ("sim_bridge/arm.py", "sim_bridge/faults.py", "sim_bridge/physics.py", "winflow_ros/task.py",
-            "winflow_ros/gym_env.py", "winflow_ros/online.py", "winflow_ros/analysis.py",
-            "winflow_ros/fault_schedule.py", "winflow_ros/flownets", "winflow_ros/benchmark",
-            "winflow_common/validation.py", "winflow_common/atomic_file.py")
+ROS_FREE = ("sim_bridge/arm.py", "sim_bridge/faults.py", "sim_bridge/physics.py", "winflow_ros/env",
+            "winflow_ros/control", "winflow_ros/bags", "winflow_ros/analysis.py", "winflow_ros/flownets",
+            "winflow_ros/benchmark", "winflow_common/validation.py", "winflow_common/atomic_file.py",
+            "winflow_common/progress.py")
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -58,7 +58,7 @@ def test_the_cores_load_no_ros_when_imported():
     import subprocess
     import sys
 
-    code = ("import sys, winflow_ros.online, winflow_ros.analysis, winflow_ros.gym_env, winflow_common.graph; "
+    code = ("import sys, winflow_ros.control.online, winflow_ros.analysis, winflow_ros.env.gym_env, winflow_common.graph; "
             "print(sorted({m.split('.')[0] for m in sys.modules} & set(%r)))" % (ROS_MODULES,))
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert result.stdout.strip() == "[]"

@@ -61,10 +61,10 @@ class Flood:
 # node module, its arguments, the topics to flood with one message factory each
 NODES = {
     "sim": ("sim_bridge.sim_node", ["-p", "mode:=lockstep"], {"joint_commands": (Float64MultiArray, _command)}),
-    "policy": ("winflow_ros.policy_node", [], {"joint_states": (JointState, _joint_state),
+    "policy": ("winflow_ros.nodes.policy_node", [], {"joint_states": (JointState, _joint_state),
                                                "target": (PointStamped, _point),
                                                "fingertip": (PointStamped, _point)}),
-    "recorder": ("winflow_ros.recorder_node", [], {"joint_states": (JointState, _joint_state),
+    "recorder": ("winflow_ros.nodes.recorder_node", [], {"joint_states": (JointState, _joint_state),
                                                    "joint_commands": (Float64MultiArray, _command)}),
 }
 

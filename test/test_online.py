@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from winflow_ros import task
+from winflow_ros.env import task
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
-from winflow_ros.online import RESEND_AFTER, STATE_PARTS, OnlineLoop, OnlineSettings
+from winflow_ros.control.online import RESEND_AFTER, STATE_PARTS, OnlineLoop, OnlineSettings
 
 TINY = WINFlowNetsConfig(warmup_steps=task.EPISODE_STEPS, candidate_actions=32, flow_actions=2, outflow_actions=4,
                          flow_updates_per_episode=2, flow_batch_size=32, retrieval_updates_per_episode=2,

@@ -14,9 +14,9 @@ import yaml
 
 from ros_helpers import node_process, stop_process, wait_until
 from winflow_common.graph import call_service
-from winflow_ros import policy_params
+from winflow_ros.nodes import policy_params
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
-from winflow_ros.policy_node import CHECKPOINT_FILE, CONFIG_FIELDS, RUNTIME_FIELDS
+from winflow_ros.nodes.policy_node import CHECKPOINT_FILE, CONFIG_FIELDS, RUNTIME_FIELDS
 
 pytestmark = pytest.mark.ros_graph
 
@@ -50,7 +50,7 @@ def policy_parameters() -> dict:
 def test_policy_yaml_holds_the_learning_config_of_winflownets_yaml() -> None:
     """config/policy.yaml and config/winflownets.yaml must never drift apart."""
     assert POLICY_YAML.read_text() == policy_params.render(policy_params.LEARNING_YAML.read_text()), \
-        "config/policy.yaml is stale: run python -m winflow_ros.policy_params"
+        "config/policy.yaml is stale: run python -m winflow_ros.nodes.policy_params"
     parameters = policy_parameters()
     learning = {name: parameters[name] for name in CONFIG_FIELDS}
     assert WINFlowNetsConfig.from_dict(learning) == WINFlowNetsConfig.from_yaml(REPO / "config" / "winflownets.yaml")
@@ -148,7 +148,7 @@ def test_policy_learns_over_ros_saves_loads_and_survives_the_sim_going_away(tmp_
     checkpoints = tmp_path / "checkpoints"
     sim_args = ros_args(SIM_YAML, {"mode": "lockstep"})
     with node_process("sim_bridge.sim_node", sim_args, log_path=tmp_path / "sim.log") as sim, \
-            node_process("winflow_ros.policy_node", ros_args(POLICY_YAML, {**FAST, "checkpoint_dir": checkpoints}),
+            node_process("winflow_ros.nodes.policy_node", ros_args(POLICY_YAML, {**FAST, "checkpoint_dir": checkpoints}),
                          log_path=tmp_path / "policy.log") as policy:
         # Warm-up (uniform actions, G trains), then dual training (F acts, F and G train), with a round of
         # two evaluation episodes (argmax of F on fixed targets, not stored, no update) after every third.
@@ -262,7 +262,7 @@ def test_policy_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path: Path, 
     policy_args = ros_args(POLICY_YAML, {**FAST, "checkpoint_dir": checkpoints, "checkpoint_every_episodes": 2,
                                          "log_every_episodes": 3})
     with node_process("sim_bridge.sim_node", ros_args(SIM_YAML, {"mode": "lockstep"}), log_path=tmp_path / "sim.log"):
-        with node_process("winflow_ros.policy_node", policy_args, log_path=tmp_path / "policy.log") as policy:
+        with node_process("winflow_ros.nodes.policy_node", policy_args, log_path=tmp_path / "policy.log") as policy:
             progress = re.compile(r"episode \d+ \| env steps \d+ \| phase dual \| return")
             probe.wait(lambda: any(e["phase"] == "dual" and e["episode"] >= 9 for e in probe.episodes)
                        and progress.search((tmp_path / "policy.log").read_text()) is not None, 180,
@@ -285,7 +285,7 @@ def test_policy_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path: Path, 
             return {bytes(info.endpoint_gid) for info in probe.node.get_publishers_info_by_topic("/learning/episode")}
 
         known = publishers()
-        with node_process("winflow_ros.policy_node", policy_args, log_path=again_log):
+        with node_process("winflow_ros.nodes.policy_node", policy_args, log_path=again_log):
             probe.wait(lambda: publishers() - known, 60, "the resumed node's learning/episode publisher")
             for _ in range(20):
                 probe.spin()
@@ -305,12 +305,12 @@ def test_policy_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path: Path, 
 
     # A checkpoint that cannot be read stops the start (it is never overwritten); resume:=false starts afresh.
     checkpoint.write_bytes(b"not a checkpoint")
-    with node_process("winflow_ros.policy_node", policy_args, log_path=tmp_path / "corrupt.log") as policy:
+    with node_process("winflow_ros.nodes.policy_node", policy_args, log_path=tmp_path / "corrupt.log") as policy:
         assert policy.wait(timeout=60) == 2
     assert f"refusing to start: cannot resume: {checkpoint}" in (tmp_path / "corrupt.log").read_text()
     assert checkpoint.read_bytes() == b"not a checkpoint"
     fresh_args = ros_args(POLICY_YAML, {**FAST, "checkpoint_dir": checkpoints, "resume": False})
-    with node_process("winflow_ros.policy_node", fresh_args, log_path=tmp_path / "fresh.log") as policy:
+    with node_process("winflow_ros.nodes.policy_node", fresh_args, log_path=tmp_path / "fresh.log") as policy:
         wait_until(lambda: "phase warmup" in (tmp_path / "fresh.log").read_text() or policy.poll() is not None, 60,
                    what="the fresh start")
         assert policy.poll() is None
@@ -338,7 +338,7 @@ def test_invalid_states_are_dropped_and_counted(tmp_path: Path, probe: Probe) ->
         target.publish(points[0])
         fingertip.publish(points[1])
 
-    with node_process("winflow_ros.policy_node", ros_args(POLICY_YAML, FAST), log_path=tmp_path / "policy.log"):
+    with node_process("winflow_ros.nodes.policy_node", ros_args(POLICY_YAML, FAST), log_path=tmp_path / "policy.log"):
         probe.wait(lambda: all(p.get_subscription_count() >= 1 for p in (joints, target, fingertip)), 30,
                    "the policy's subscriptions")
         publish_state(1, [math.nan, 0.0])
@@ -354,7 +354,7 @@ def test_invalid_states_are_dropped_and_counted(tmp_path: Path, probe: Probe) ->
 
 
 def test_policy_refuses_bad_start_parameters(tmp_path: Path) -> None:
-    with node_process("winflow_ros.policy_node", ros_args(POLICY_YAML, {"flow_lr": 2.0}),
+    with node_process("winflow_ros.nodes.policy_node", ros_args(POLICY_YAML, {"flow_lr": 2.0}),
                       log_path=tmp_path / "policy.log") as policy:
         assert policy.wait(timeout=60) == 2
     assert "refusing to start: flow_lr must be" in (tmp_path / "policy.log").read_text()
@@ -364,7 +364,7 @@ def test_realtime_mode_keeps_acting_while_it_trains(tmp_path: Path, probe: Probe
     """Realtime sim at 50 Hz: training runs in the policy's own thread while control goes on (latency: bench/)."""
     with node_process("sim_bridge.sim_node", ros_args(SIM_YAML, {"mode": "realtime", "rate_hz": 50.0}),
                       log_path=tmp_path / "sim.log"), \
-            node_process("winflow_ros.policy_node", ros_args(POLICY_YAML, {**FAST, "mode": "realtime",
+            node_process("winflow_ros.nodes.policy_node", ros_args(POLICY_YAML, {**FAST, "mode": "realtime",
                                                                            "warmup_steps": 100}),
                          log_path=tmp_path / "policy.log") as policy:
         probe.wait(lambda: sum(e["phase"] == "dual" for e in probe.episodes) >= 3, 90, "dual-phase episodes")

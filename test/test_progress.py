@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import io
 
-from winflow_ros.progress import Progress, duration
+from winflow_common.progress import Progress, duration
 
 
 class Terminal(io.StringIO):

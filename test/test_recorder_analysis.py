@@ -17,7 +17,7 @@ from rosbags.typesys import Stores, get_typestore
 from ros_helpers import node_process, ros_env, stop_process, wait_until
 from winflow_common.graph import EpisodeRecord, FaultEventRecord
 from winflow_ros import analysis
-from winflow_ros.recorder_node import DEFAULT_TOPICS
+from winflow_ros.nodes.recorder_node import DEFAULT_TOPICS
 
 pytestmark = pytest.mark.ros_graph
 
@@ -435,7 +435,7 @@ def test_recorder_keeps_every_message_of_live_publishers(tmp_path: Path, storage
     node = rclpy.create_node("recorder_test_publisher")
     try:
         topics = ", ".join([*DEFAULT_TOPICS, "chatter"])  # chatter: not a known topic, found on the graph
-        with node_process("winflow_ros.recorder_node",
+        with node_process("winflow_ros.nodes.recorder_node",
                           ["--ros-args", "--params-file", str(REPO / "config" / "recorder.yaml"),
                            "-p", f"output:={bag}", "-p", f"storage:={storage}", "-p", f"topics:=[{topics}]"],
                           log_path=tmp_path / "recorder.log") as recorder:
@@ -504,7 +504,7 @@ def test_recorder_stops_soon_while_publishers_go_on(tmp_path: Path) -> None:
     node = rclpy.create_node("recorder_stop_publisher")
     sent: list[tuple[int, float]] = []  # (index, wall time when published)
     try:
-        with node_process("winflow_ros.recorder_node", ["--ros-args", "-p", f"output:={bag}"],
+        with node_process("winflow_ros.nodes.recorder_node", ["--ros-args", "-p", f"output:={bag}"],
                           log_path=tmp_path / "recorder.log") as recorder:
             chatter = node.create_publisher(String, "learning/episode", QoSProfile(depth=1000))
             wait_until(lambda: chatter.get_subscription_count() >= 1, 30,
@@ -547,7 +547,7 @@ def test_recorder_refuses_an_existing_bag_and_a_bad_storage(tmp_path: Path) -> N
              ([f"output:={tmp_path / 'new'}", "storage:=zip"], "storage must be one of")]
     for parameters, reason in cases:
         args = [item for p in parameters for item in ("-p", p)]
-        result = subprocess.run([sys.executable, "-m", "winflow_ros.recorder_node", "--ros-args", *args],
+        result = subprocess.run([sys.executable, "-m", "winflow_ros.nodes.recorder_node", "--ros-args", *args],
                                 env=ros_env(), capture_output=True, text=True, timeout=60)
         assert result.returncode == 2, result.stdout + result.stderr
         assert reason in result.stderr and "Traceback" not in result.stderr

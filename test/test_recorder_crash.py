@@ -20,13 +20,14 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from ros_helpers import node_process, ros_env, ros_node, wait_until
-from winflow_ros import analysis, bag_repair
+from winflow_ros import analysis
+from winflow_ros.bags import bag_repair
 
 pytestmark = pytest.mark.ros_graph
 
 RECORD_SECONDS = 10.0  # of recording before the kill (the 40 s run is bench/bench_recorder_crash.py)
 LOSS_WINDOW = 2.0  # s before the kill that may be lost
-RECORDER = "winflow_ros.recorder_node"
+RECORDER = "winflow_ros.nodes.recorder_node"
 SIM = "sim_bridge.sim_node"
 
 
@@ -108,7 +109,7 @@ def test_recorder_killed_keeps_all_but_the_last_seconds(tmp_path: Path, storage:
     copy = tmp_path / "reindexed"
     shutil.copytree(bag, copy)
     (copy / "metadata.yaml").unlink()  # as if killed before the first flush of the metadata
-    result = subprocess.run([sys.executable, "-m", "winflow_ros.bag_repair", str(copy)], env=ros_env(),
+    result = subprocess.run([sys.executable, "-m", "winflow_ros.bags.bag_repair", str(copy)], env=ros_env(),
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert "recovered" in result.stdout and "/joint_states" in result.stdout
@@ -133,7 +134,7 @@ def _kill_writer_mid_flush(bag: Path, storage: str) -> int:
     script = (
         "import os, signal, sys, time\n"
         "from rosbags.typesys import Stores, get_typestore\n"
-        "from winflow_ros.bag_writer import CrashSafeWriter\n"
+        "from winflow_ros.bags.bag_writer import CrashSafeWriter\n"
         "store = get_typestore(Stores.ROS2_JAZZY)\n"
         "writer = CrashSafeWriter(sys.argv[1], sys.argv[2], flush_period=0.05)\n"
         "writer.open()\n"
@@ -177,7 +178,7 @@ def test_reindex_recovers_every_complete_chunk_or_row(tmp_path: Path, storage: s
     with AnyReader([tmp_path / "copy"]) as reader:
         assert sum(1 for _ in reader.messages()) == flushed
 
-    result = subprocess.run([sys.executable, "-m", "winflow_ros.bag_repair", str(bag)], env=ros_env(),
+    result = subprocess.run([sys.executable, "-m", "winflow_ros.bags.bag_repair", str(bag)], env=ros_env(),
                             capture_output=True, text=True, timeout=60)  # in place, as `ros2 bag reindex`
     assert result.returncode == 0, result.stderr
     assert f"recovered {flushed} messages on 1 topics" in result.stdout
@@ -191,7 +192,7 @@ def test_reindex_refuses_what_it_cannot_recover(tmp_path: Path) -> None:
     empty.mkdir()
     (empty / "empty.mcap").write_bytes(b"")
     for bag, reason in [(tmp_path / "nowhere", "no such bag"), (empty, "empty file")]:
-        result = subprocess.run([sys.executable, "-m", "winflow_ros.bag_repair", str(bag)], env=ros_env(),
+        result = subprocess.run([sys.executable, "-m", "winflow_ros.bags.bag_repair", str(bag)], env=ros_env(),
                                 capture_output=True, text=True, timeout=60)
         assert result.returncode == 2 and reason in result.stderr and "Traceback" not in result.stderr
     assert not (empty / "metadata.yaml").exists()
@@ -204,7 +205,7 @@ def test_analyze_repairs_a_bag_without_metadata_into_its_output(tmp_path: Path) 
     script = (
         "import json, os, signal, sys, time\n"
         "from rosbags.typesys import Stores, get_typestore\n"
-        "from winflow_ros.bag_writer import CrashSafeWriter\n"
+        "from winflow_ros.bags.bag_writer import CrashSafeWriter\n"
         "store = get_typestore(Stores.ROS2_JAZZY)\n"
         "string = 'std_msgs/msg/String'\n"
         "writer = CrashSafeWriter(sys.argv[1], 'mcap', flush_period=0.05)\n"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sim_bridge.physics import ReacherPhysics
-from winflow_ros import task
+from winflow_ros.env import task
 
 
 def joint_state(names, positions, velocities):
@@ -106,7 +106,7 @@ def test_task_layer_imports_no_ros():
     from pathlib import Path
 
     code = (
-        "import sys, winflow_ros.task, winflow_ros.gym_env\n"
+        "import sys, winflow_ros.env.task, winflow_ros.env.gym_env\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rosidl_runtime_py') or m.endswith('_msgs')]\n"
         "assert not bad, bad\n"
     )
@@ -115,7 +115,7 @@ def test_task_layer_imports_no_ros():
 
 def test_zero_torque_return_is_the_measured_level() -> None:
     """task.ZERO_TORQUE_RETURN (the analysis's recovery floor) against zero torque on 200 fresh resets."""
-    from winflow_ros.gym_env import make_env
+    from winflow_ros.env.gym_env import make_env
 
     env = make_env(seed=0)
     returns = []
@@ -133,7 +133,7 @@ def test_zero_torque_return_is_the_measured_level() -> None:
 def test_zero_torque_on_the_fixed_evaluation_targets() -> None:
     """The benchmark's 10 evaluation episodes and the online rounds' first 5: deterministic resets, so
     task.ZERO_TORQUE_EVAL_RETURN and ZERO_TORQUE_ROUND_RETURN are these returns to their two decimals."""
-    from winflow_ros.gym_env import make_env
+    from winflow_ros.env.gym_env import make_env
 
     env = make_env(seed=0)
     returns = []

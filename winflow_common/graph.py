@@ -30,11 +30,11 @@ class NodeSpec:
 
 # Start order: the recorder first, so it hears every other node's first messages.
 NODES: tuple[NodeSpec, ...] = (
-    NodeSpec("recorder", "recorder", "recorder", "winflow_ros.recorder_node", "recorder.yaml"),
+    NodeSpec("recorder", "recorder", "recorder", "winflow_ros.nodes.recorder_node", "recorder.yaml"),
     NodeSpec("sim", "reacher_sim", "sim_node", "sim_bridge.sim_node", "sim.yaml"),
-    NodeSpec("fault_injector", "fault_injector", "fault_injector", "winflow_ros.fault_injector_node",
+    NodeSpec("fault_injector", "fault_injector", "fault_injector", "winflow_ros.nodes.fault_injector_node",
              "fault_injector.yaml"),
-    NodeSpec("policy", "winflow_policy", "policy_node", "winflow_ros.policy_node", "policy.yaml"),
+    NodeSpec("policy", "winflow_policy", "policy_node", "winflow_ros.nodes.policy_node", "policy.yaml"),
 )
 NODE = {spec.key: spec for spec in NODES}
 

@@ -15,7 +15,7 @@ time (a record's `wall_time`, else the bag's receive time). A fault's env step i
 the last training episode that ended at or before the switch.
 
 A bag whose writer was killed (no metadata.yaml, or an unclosed storage file) is first recovered by
-winflow_ros.bag_repair into `<out>/recovered_bag` (the bag itself is not changed), and the report
+winflow_ros.bags.bag_repair into `<out>/recovered_bag` (the bag itself is not changed), and the report
 says what was recovered.
 
 Restarts: a policy that restarts (fresh, or resumed from a checkpoint older than its last episode)
@@ -61,7 +61,7 @@ import numpy as np
 
 from winflow_common.atomic_file import atomic_write_bytes
 from winflow_common.graph import ADAPTATION, EPISODES, FAULT_EVENTS, AdaptationRecord, EpisodeRecord, FaultEventRecord, RecordError
-from winflow_ros import task
+from winflow_ros.env import task
 from winflow_ros.benchmark import metrics
 from winflow_ros.benchmark.reference import FRESH_LEARNER_LEVELS
 
@@ -288,7 +288,7 @@ def _identity(record: Episode | FaultEvent | Detection) -> tuple:
 
 
 def _unclosed(bag: Path) -> bool:
-    from winflow_ros.bag_repair import needs_repair
+    from winflow_ros.bags.bag_repair import needs_repair
 
     return bag.is_dir() and needs_repair(bag)
 
@@ -759,7 +759,7 @@ RUN_SECTION = "\n## Run\n"  # the main job's section at the end of its report (t
 def readable_bag(bag: Path, out_dir: Path) -> tuple[Path, str | None]:
     """The bag to read: `bag` itself, or for an unclosed one (a killed recorder) its copy recovered by
     bag_repair into out_dir/recovered_bag (replaced if there) and what was recovered. The bag is not changed."""
-    from winflow_ros.bag_repair import RepairError, reindex
+    from winflow_ros.bags.bag_repair import RepairError, reindex
 
     if not _unclosed(bag):
         return bag, None

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from winflow_common.graph import EPISODES, JOINT_STATES, TARGET, EpisodeRecord, RecordError
-from winflow_ros import task
+from winflow_ros.env import task
 
 CLIP_MP4 = "arm_clip.mp4"
 CLIP_STRIP = "arm_clip.png"  # one still per switch and column: each episode's last frame with its path
@@ -419,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ClipError(str(error)) from None
         else:
             switches = [Switch(**s) for s in json.loads(args.switches)]
-        from winflow_ros.progress import Progress
+        from winflow_common.progress import Progress
 
         with Progress("clip", unit="frames", stream=sys.stderr) as bar:
             result = render_clip(args.bag, switches, args.out, args.rows, progress=bar.update)

@@ -41,7 +41,7 @@ from winflow_common.graph import EpisodeRecord, FaultEventRecord, ServiceError, 
 from winflow_common.processes import StopRequest, catch_stop_signals, start_process_group, stop_process_group
 from winflow_ros.analysis import BagError, analyze
 from winflow_ros.flownets.config import VARIANTS, WINFlowNetsConfig
-from winflow_ros.progress import Progress, duration
+from winflow_common.progress import Progress, duration
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "winflow_ros"

@@ -31,7 +31,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402 - the backend must be chosen first
 import numpy as np  # noqa: E402
 
-from winflow_ros.gym_env import make_env  # noqa: E402
+from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.benchmark import metrics  # noqa: E402
 from winflow_ros.benchmark.spec import CONDITION_FAULTS  # noqa: E402
 from winflow_ros.flownets.trainer import UniformRandomPolicy, ZeroTorquePolicy, evaluate  # noqa: E402

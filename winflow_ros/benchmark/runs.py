@@ -35,7 +35,7 @@ from winflow_ros.benchmark.results import atomic_write_text
 from winflow_ros.benchmark.spec import Phase, RunSpec
 from winflow_ros.benchmark.tensorboard import RunBoard
 from winflow_ros.flownets import CheckpointError, trainer
-from winflow_ros.gym_env import make_env
+from winflow_ros.env.gym_env import make_env
 
 _CHECKPOINT_SCHEMA = "winflow_ros.benchmark.checkpoint/1"
 

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from sim_bridge.faults import FAULTS
-from winflow_ros import task
+from winflow_ros.env import task
 from winflow_ros.flownets import VARIANTS, WINFlowNetsConfig
 
 FLOWNET_METHODS: tuple[str, ...] = VARIANTS

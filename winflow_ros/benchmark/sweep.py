@@ -27,7 +27,7 @@ from winflow_ros.benchmark import metrics
 from winflow_ros.benchmark.results import ResultStore, build_summary
 from winflow_ros.benchmark.runs import execute_chain
 from winflow_ros.benchmark.spec import RunSpec
-from winflow_ros.progress import Progress, duration
+from winflow_common.progress import Progress, duration
 
 REDRAW_S = 1.0  # s between two redraws of the sweep's progress bar on a terminal (its elapsed time and ETA)
 

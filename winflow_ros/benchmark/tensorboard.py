@@ -2,7 +2,7 @@
 
 One log directory per run (DIR/tensorboard/<method>__<condition>__s<seed>), so TensorBoard lists the
 runs by method, condition and seed. The x-axis is the run's env steps (fault runs: the normal phase,
-then the fault phase from the switch). The tags follow winflow_ros.telemetry (the main job's):
+then the fault phase from the switch). The tags follow winflow_ros.control.telemetry (the main job's):
 
 - `evaluation/return` and `evaluation/return_std`: each evaluation (mean and std over its episodes)
 - `episode/return`: each training episode's return (the learner's own actions: sampled for WINFlowNets,

@@ -1,7 +1,7 @@
 """CleanRL-style loops that drive a WINFlowNetsAgent on a Gymnasium env (the benchmark's and the bench's).
 
 The env is any Gymnasium env with a [-1, 1] action box whose step info carries "distance"
-(|fingertip - target|, as winflow_ros.gym_env.ReacherFaultEnv provides).
+(|fingertip - target|, as winflow_ros.env.gym_env.ReacherFaultEnv provides).
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ writer flushes at least every `flush_period` s:
 - sqlite3: the open transaction is committed.
 
 After each flush metadata.yaml is replaced (atomically) with the counts of what is now on disk. A
-kill in the middle of a flush leaves a half-written tail that `reindex` (winflow_ros.bag_repair)
+kill in the middle of a flush leaves a half-written tail that `reindex` (winflow_ros.bags.bag_repair)
 cuts off. Timestamps are kept non-decreasing (a wall clock stepped back by NTP is held), because
 readers of an MCAP file without index need them in order.
 
@@ -37,7 +37,7 @@ from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 from rosbags.typesys.store import Typestore
 
-from winflow_ros.bag_repair import BAG_VERSION, MCAP_TAIL, TopicCount, write_metadata
+from winflow_ros.bags.bag_repair import BAG_VERSION, MCAP_TAIL, TopicCount, write_metadata
 
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}

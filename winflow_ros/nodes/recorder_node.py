@@ -9,7 +9,7 @@ matched, so a launcher can hold a run until the recorder hears every node. On SI
 recorder first writes what was published before the stop and is still queued (not what publishers
 send after it), then closes the bag (metadata.yaml), so it is valid.
 
-Crash-safe (winflow_ros.bag_writer): the storage file and metadata.yaml are flushed at least every
+Crash-safe (winflow_ros.bags.bag_writer): the storage file and metadata.yaml are flushed at least every
 `flush_period` s (MCAP chunks by time as well as size, sqlite3 commits), so a recorder killed by
 SIGKILL leaves a bag that is readable as it is, missing at most the last flush period; `reindex`
 repairs one killed in the middle of a flush. A full disk (or a file-size limit) stops the
@@ -37,7 +37,7 @@ from std_srvs.srv import Trigger
 
 from winflow_common import graph
 from winflow_common.node_main import InvalidParameterError, spin_node
-from winflow_ros.bag_writer import STORAGES, CrashSafeWriter, StorageError
+from winflow_ros.bags.bag_writer import STORAGES, CrashSafeWriter, StorageError
 
 NODE_NAME = graph.NODE["recorder"].name
 QUEUE_DEPTH = 1000  # messages a subscription holds while the recorder catches up (a few s of a run)

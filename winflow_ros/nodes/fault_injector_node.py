@@ -25,7 +25,7 @@ from sim_bridge.faults import EFFECTS, FAULT_NAMES, FAULT_PARAMETERS, FaultError
 from winflow_common import graph
 from winflow_common.graph import FaultEventRecord, qos
 from winflow_common.node_main import spin_node
-from winflow_ros.fault_schedule import ENTRY_FORMAT, FaultSchedule, ScheduledSwitch, parse_schedule
+from winflow_ros.control.fault_schedule import ENTRY_FORMAT, FaultSchedule, ScheduledSwitch, parse_schedule
 
 NODE_NAME = graph.NODE["fault_injector"].name
 SYNC_PERIOD = 0.5  # s (wall): how often a fault the sim has not confirmed yet is retried

@@ -1,6 +1,6 @@
 """The policy node's online loop without ROS: episodes, resets, realtime staging, training, progress.
 
-OnlineLoop turns the sim's state messages (duck-typed, see winflow_ros.task) into commands and
+OnlineLoop turns the sim's state messages (duck-typed, see winflow_ros.env.task) into commands and
 training. It talks to the graph only through ControlPorts, which the node implements with its
 publishers and its reset client, so every rule here is tested without DDS (test_online.py).
 Threads: every method but the realtime training thread's runs on the node's one executor thread.
@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from winflow_common.graph import FINGERTIP, JOINT_STATES, TARGET, AdaptationRecord, EpisodeRecord
-from winflow_ros import task
+from winflow_ros.env import task
 from winflow_ros.flownets import RUNTIME_FIELDS, CheckpointError, FlowActor, WINFlowNetsAgent, WINFlowNetsConfig
 
 STATE_PARTS = (JOINT_STATES.name, TARGET.name, FINGERTIP.name)  # the messages of one state, by topic

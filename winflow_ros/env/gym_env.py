@@ -14,7 +14,7 @@ import numpy as np
 
 from sim_bridge.faults import FaultSpec
 from sim_bridge.physics import ArmState, ReacherPhysics
-from winflow_ros import task
+from winflow_ros.env import task
 
 
 def as_fault_spec(fault: FaultSpec | str) -> FaultSpec:

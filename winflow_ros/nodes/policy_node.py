@@ -1,6 +1,6 @@
 """ROS 2 node `winflow_policy`: controls the Reacher sim with WINFlowNets and trains it online.
 
-A thin adapter around winflow_ros.online.OnlineLoop: it declares the parameters, moves state
+A thin adapter around winflow_ros.control.online.OnlineLoop: it declares the parameters, moves state
 messages in and commands, episode records and diagnostics out, and calls the sim's ~/reset for
 the loop. One SingleThreadedExecutor runs every callback and none waits on a future
 (docs/nodes.md says why). Reference: docs/policy.md.
@@ -28,10 +28,10 @@ from std_srvs.srv import Trigger
 from winflow_common import graph
 from winflow_common.graph import AdaptationRecord, EpisodeRecord, FaultEventRecord, RecordError, qos
 from winflow_common.node_main import InvalidParameterError, spin_node
-from winflow_ros import task
+from winflow_ros.env import task
 from winflow_ros.flownets import RUNTIME_FIELDS, CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig
-from winflow_ros.online import CONFIG_FIELDS, OnlineLoop, OnlineSettings, agent_summary, fitting_agent
-from winflow_ros.telemetry import RunTelemetry
+from winflow_ros.control.online import CONFIG_FIELDS, OnlineLoop, OnlineSettings, agent_summary, fitting_agent
+from winflow_ros.control.telemetry import RunTelemetry
 
 NODE_NAME = graph.NODE["policy"].name
 MODES = ("lockstep", "realtime")
@@ -127,7 +127,7 @@ class PolicyNode(Node):
                         "checkpoints and resuming; empty: $ROS_HOME/<namespace>/<node name> (~/.ros/winflow_policy)"))
         self.declare_parameter("tensorboard_dir", "", ParameterDescriptor(
             description="write TensorBoard scalars (returns, losses, learning rate, phase, faults, detections; "
-                        "winflow_ros/telemetry.py) into this directory; empty: none", read_only=True))
+                        "winflow_ros/control/telemetry.py) into this directory; empty: none", read_only=True))
         self.declare_parameter("resume", True, ParameterDescriptor(
             description=f"at start, continue from {CHECKPOINT_FILE} in checkpoint_dir when there is one; "
                         "false: always start a new agent", read_only=True))
