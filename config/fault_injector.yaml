@@ -11,5 +11,6 @@ fault_injector:
       joint: joint1          # joint0 | joint1
       range: [-1.5, 1.5]     # rad, lo < hi, inside the joint's own range (joint1: [-3, 3])
     sim_node: reacher_sim    # sim node whose parameters carry the fault (read-only)
+    adopt_sim_fault: true    # with fault none at start-up, keep the fault the sim already has (read-only)
     # Timed switches for experiments, '<trigger>:<fault>' with t=<sim s> or step=<control periods>:
     # schedule: ["t=60.0:actuator_damage", "step=6000:none"]

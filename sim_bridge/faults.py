@@ -10,6 +10,7 @@ same readable reason everywhere.
 from __future__ import annotations
 
 import array
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -19,7 +20,6 @@ from typing import Any
 import numpy as np
 
 from sim_bridge.arm import JOINT_LIMITS, JOINT_NAMES, N_ACTUATORS
-
 
 
 class FaultError(ValueError):
@@ -111,6 +111,9 @@ class Effect:
     settings: tuple[Setting, ...]
     check: Callable[[FaultSpec, int], None]  # FaultError with the reason if a setting is invalid
     knobs: Callable[[FaultSpec], dict[str, list[float]]]  # the knobs it changes, with their values
+    # The inverse of `knobs`: the settings (FaultSpec fields) this effect shows in the knob values, or None
+    # where its knobs are the intact arm's; FaultError where no setting of it gives these values.
+    read: Callable[[Mapping[str, Sequence[float]]], dict[str, Any] | None]
 
     def parameter(self, setting: Setting) -> str:
         return f"{self.name}.{setting.name}"
@@ -129,6 +132,27 @@ def _check_actuator_damage(spec: FaultSpec, n_actuators: int) -> None:
         raise FaultError(f"actuator_damage.actuators has duplicates: {list(actuators)}")
 
 
+def _read_actuator_damage(knobs: Mapping[str, Sequence[float]]) -> dict[str, Any] | None:
+    scales = [float(value) for value in knobs["actuator_scale"]]
+    damaged = tuple(index for index, value in enumerate(scales) if value != 1.0)
+    if not damaged:
+        return None
+    if len({scales[index] for index in damaged}) > 1:
+        raise FaultError(f"actuator_scale {scales}: actuator_damage gives every damaged actuator the same scale")
+    return {"scale": scales[damaged[0]], "actuators": damaged}
+
+
+def _read_reduced_rom(knobs: Mapping[str, Sequence[float]]) -> dict[str, Any] | None:
+    narrowed = {joint: tuple(float(value) for value in knobs[f"joint_range.{joint}"]) for joint in JOINT_NAMES
+                if validate_joint_range(joint, knobs[f"joint_range.{joint}"]) is not None}
+    if not narrowed:
+        return None
+    if len(narrowed) > 1:
+        raise FaultError(f"joint ranges of {', '.join(narrowed)} are narrowed: reduced_rom narrows one joint")
+    [(joint, joint_range)] = narrowed.items()
+    return {"joint": joint, "joint_range": joint_range}
+
+
 def _check_reduced_rom(spec: FaultSpec, n_actuators: int) -> None:
     if not isinstance(spec.joint_range, tuple) or not spec.joint_range:
         raise FaultError("reduced_rom.range is empty; give [lo, hi]")
@@ -145,6 +169,7 @@ EFFECTS: dict[str, Effect] = {effect.name: effect for effect in (
         _check_actuator_damage,
         lambda spec: {"actuator_scale": [float(spec.scale) if index in spec.actuators else 1.0
                                          for index in range(N_ACTUATORS)]},
+        _read_actuator_damage,
     ),
     Effect(
         "reduced_rom",
@@ -153,6 +178,7 @@ EFFECTS: dict[str, Effect] = {effect.name: effect for effect in (
                  "lo < hi, inside the joint's own range")),
         _check_reduced_rom,
         lambda spec: {f"joint_range.{spec.joint}": [float(value) for value in spec.joint_range]},
+        _read_reduced_rom,
     ),
 )}
 
@@ -191,6 +217,27 @@ class FaultSpec:
     def from_parameters(cls, values: Mapping[str, Any]) -> FaultSpec:
         """The spec of fault injector parameter values (FAULT_PARAMETERS names; missing ones keep defaults)."""
         return cls(**{FAULT_PARAMETERS[name]: value for name, value in values.items() if name in FAULT_PARAMETERS})
+
+    @classmethod
+    def from_knob_values(cls, knobs: Mapping[str, Sequence[float]], base: FaultSpec | None = None) -> FaultSpec:
+        """The fault the arm has, read back from its knob values (the sim's parameters): the inverse of knob_values.
+
+        Settings of effects the arm does not show keep `base`'s values. FaultError where the values are no
+        fault of the catalogue (e.g. two actuators damaged by different scales, set on the sim directly).
+        """
+        missing = sorted(set(KNOBS) - set(knobs))
+        if missing:
+            raise FaultError(f"knob values lack {', '.join(missing)}")
+        for name, knob in KNOBS.items():
+            knob.check(knobs[name])
+        shown = {name: settings for name, effect in EFFECTS.items() if (settings := effect.read(knobs)) is not None}
+        names = [name for name, effects in FAULTS.items() if set(effects) == set(shown)]
+        if not names:
+            raise FaultError(f"the arm shows the effects {', '.join(shown)}, which no fault of the catalogue combines")
+        fields = {field: value for settings in shown.values() for field, value in settings.items()}
+        spec = dataclasses.replace(base or cls(), name=names[0], **fields)
+        spec.validate()
+        return spec
 
     @property
     def effects(self) -> tuple[Effect, ...]:

@@ -274,3 +274,44 @@ def test_a_restarted_sim_gets_the_fault_again(graph, logs):
                     sim.wait(timeout=10)
     assert len(events.events) == 2 and events.events[1]["sim_time"] < events.events[0]["sim_time"] + 5.0
     assert "the sim restarted: applying fault 'actuator_damage' again" in injector_log.read_text()
+
+
+def test_a_restarted_injector_keeps_the_sims_fault(graph, logs):
+    """An injector killed (SIGKILL) and started again with `fault: none` adopts the fault the sim still has,
+    with its settings, instead of repairing the arm, and drops schedule entries already past;
+    `adopt_sim_fault:=false` restores the old behaviour."""
+    import os
+    import signal
+
+    driver, _ = graph
+    namespace = ["-r", "__ns:=/injector_restart", "-r", "/clock:=/injector_restart/clock"]
+    sim_name, injector_name = "/injector_restart/reacher_sim", "/injector_restart/fault_injector"
+    events = FaultEvents(driver.node, "/injector_restart/fault_events")
+    with node_process("sim_bridge.sim_node", ["--ros-args", *namespace], log_path=logs / "adopt_sim.log"):
+        first_args = ["--ros-args", *namespace, "-p", "fault:=actuator_damage", "-p", "actuator_damage.scale:=0.5",
+                      "-p", "actuator_damage.actuators:=[1]"]
+        with node_process("winflow_ros.nodes.fault_injector_node", first_args,
+                          log_path=logs / "adopt_injector0.log") as first:
+            wait_until(lambda: events.events, 60, driver.spin, what="the first injector's fault")
+            os.killpg(first.pid, signal.SIGKILL)
+            first.wait(timeout=10)
+        assert driver.get_parameters(sim_name, ["actuator_scale"]) == {"actuator_scale": [1.0, 0.5]}
+        restarted_log = logs / "adopt_injector1.log"
+        past_schedule = ["-p", "schedule:=['t=0.0:none']"]  # its one entry is past when it starts: dropped
+        with node_process("winflow_ros.nodes.fault_injector_node", ["--ros-args", *namespace, *past_schedule],
+                          log_path=restarted_log):
+            wait_until(lambda: len(events.events) > 1, 60, driver.spin, what="the restarted injector's event")
+            driver.spin_for(1.0)
+            assert [(e["fault"], e["source"]) for e in events.events[1:]] == [("actuator_damage", "sim")]
+            assert events.events[1]["settings"] == {"actuator_damage.scale": 0.5, "actuator_damage.actuators": [1]}
+            assert driver.get_parameters(sim_name, ["actuator_scale"]) == {"actuator_scale": [1.0, 0.5]}
+            assert driver.get_parameters(injector_name, ["fault", "actuator_damage.scale"]) == {
+                "fault": "actuator_damage", "actuator_damage.scale": 0.5}
+        assert "the sim already has fault 'actuator_damage'" in restarted_log.read_text()
+        assert "schedule 't=0.0:none' is past; the sim's fault 'actuator_damage' is kept" in restarted_log.read_text()
+        with node_process("winflow_ros.nodes.fault_injector_node",
+                          ["--ros-args", *namespace, "-p", "adopt_sim_fault:=false"],
+                          log_path=logs / "adopt_injector2.log"):
+            wait_until(lambda: len(events.events) > 2, 60, driver.spin, what="the non-adopting injector's event")
+            assert events.events[2]["fault"] == "none"
+            assert driver.get_parameters(sim_name, ["actuator_scale"]) == {"actuator_scale": [1.0, 1.0]}

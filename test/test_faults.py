@@ -112,6 +112,30 @@ def test_actuator_scales_and_joint_ranges_per_fault():
         FaultSpec("actuator_damage").actuator_scales(1)
 
 
+@pytest.mark.parametrize("name", FAULT_NAMES)
+@pytest.mark.parametrize("settings", [{}, {"scale": 0.5, "actuators": (1,), "joint": "joint1", "joint_range": (-1.0, 2.0)},
+                                      {"scale": 0.1, "actuators": (0,), "joint": "joint0", "joint_range": (-2.0, 2.0)}])
+def test_knob_values_read_back_give_the_fault_and_its_settings(name, settings):
+    """A restarted fault injector adopts the sim's fault from the sim's knob parameters: the inverse of knob_values."""
+    spec = FaultSpec(name=name, **settings)
+    back = FaultSpec.from_knob_values(spec.knob_values())
+    assert back.name == name and back.settings() == spec.settings()
+    assert back.knob_values() == spec.knob_values()
+
+
+def test_knob_values_of_no_catalogue_fault_are_refused_with_a_reason():
+    intact = FaultSpec().knob_values()
+    with pytest.raises(FaultError, match="same scale"):
+        FaultSpec.from_knob_values({**intact, "actuator_scale": [0.5, 0.25]})
+    with pytest.raises(FaultError, match="narrows one joint"):
+        FaultSpec.from_knob_values({**intact, "joint_range.joint0": [-1.0, 1.0], "joint_range.joint1": [-1.0, 1.0]})
+    with pytest.raises(FaultError, match="lack joint_range.joint1"):
+        FaultSpec.from_knob_values({"actuator_scale": [1.0, 1.0], "joint_range.joint0": []})
+    with pytest.raises(FaultError, match="outside"):
+        FaultSpec.from_knob_values({**intact, "actuator_scale": [0.0, 1.0]})
+    assert FaultSpec.from_knob_values(intact) == FaultSpec()
+
+
 def test_validate_actuator_scale_for_the_sim_node_parameter():
     assert validate_actuator_scale([0.25, 1.0], 2) == (0.25, 1.0)
     assert validate_actuator_scale(np.array([1, 1]), 2) == (1.0, 1.0)

@@ -4,7 +4,9 @@
 validates (sim_bridge.faults, the same checks as the sim), the post-set callback sends the fault's
 sim parameters (actuator_scale, joint_range.*) to the sim in one atomic SetParametersAtomically
 request, and only when the sim confirms is the switch published on fault_events (transient local,
-so a late recorder still gets the current fault). See docs/nodes.md.
+so a late recorder still gets the current fault). A restarted injector whose start-up fault is `none`
+first reads the sim's fault parameters and adopts the fault the arm already has (`adopt_sim_fault`),
+so a crash of the injector does not repair the arm. See docs/nodes.md.
 """
 from __future__ import annotations
 
@@ -12,16 +14,16 @@ import time
 from collections.abc import Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
-from rcl_interfaces.srv import SetParametersAtomically
+from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.node import Node
-from rclpy.parameter import Parameter
+from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
 from sim_bridge.arm import CONTROL_PERIOD, N_ACTUATORS
-from sim_bridge.faults import EFFECTS, FAULT_NAMES, FAULT_PARAMETERS, FaultError, FaultSpec
+from sim_bridge.faults import EFFECTS, FAULT_NAMES, FAULT_PARAMETERS, KNOBS, FaultError, FaultSpec
 from winflow_common import graph
 from winflow_common.graph import FaultEventRecord, qos
 from winflow_common.node_main import spin_node
@@ -59,9 +61,13 @@ class FaultInjectorNode(Node):
         self._waiting_since: float | None = None  # when _sync last found the sim absent (None: it is there)
         self._sim_time: float | None = None
         self._schedule = FaultSchedule(_schedule_switches(self.get_parameter("schedule").value))
+        # Nothing asked for at start-up: the arm's own fault (a restart after a crash) is kept, not repaired.
+        self._adopt_pending = bool(self.get_parameter("adopt_sim_fault").value) and self._desired.name == "none"
+        self._adopt_request: tuple[float, Future] | None = None
 
         self._events_pub = self.create_publisher(String, graph.FAULT_EVENTS.name, qos(graph.FAULT_EVENTS))
         self._client = self.create_client(SetParametersAtomically, f"{sim_node}/set_parameters_atomically")
+        self._knob_client = self.create_client(GetParameters, f"{sim_node}/get_parameters")
         self._clock_subscription = self.create_subscription(
             Clock, graph.CLOCK.name, self._on_clock, QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
         self._clock_publishers: set[bytes] | None = None  # /clock publishers seen on the graph (a new one: a new sim)
@@ -89,6 +95,9 @@ class FaultInjectorNode(Node):
         self.declare_parameter("sim_node", "reacher_sim", descriptor(
             "name of the sim node whose parameters carry the fault (relative names follow the namespace)",
             read_only=True))
+        self.declare_parameter("adopt_sim_fault", True, descriptor(
+            "with fault none at start-up, first take over the fault the sim already has (a restarted injector "
+            "keeps the arm as it is); false: apply the start-up parameters whatever the sim has", read_only=True))
         declared = self.declare_parameter("schedule", Parameter.Type.STRING_ARRAY, descriptor(
             "timed fault switches for experiments; each fires once when sim time reaches it", ENTRY_FORMAT))
         if declared.type_ == Parameter.Type.NOT_SET:  # an empty default would be typed as a byte array
@@ -120,6 +129,7 @@ class FaultInjectorNode(Node):
             # Due switches fire on the next /clock (the sim re-publishes it even when idle).
             self._schedule = FaultSchedule(_schedule_switches(self.get_parameter("schedule").value))
         if names & FAULT_PARAMETERS.keys():
+            self._adopt_pending = False  # a fault asked for now wins over the one the sim had
             self._desired = self._fault_spec({})
             self._desired_source = self._switch_source
             self._refused = None  # setting it again is asking again
@@ -140,6 +150,8 @@ class FaultInjectorNode(Node):
         self._applied = None
 
     def _check_schedule(self) -> None:
+        if self._adopt_pending:
+            return  # the sim's own fault decides first whether past entries still apply
         switch = None if self._sim_time is None else self._schedule.due(self._sim_time)
         if switch is None:
             return
@@ -189,6 +201,9 @@ class FaultInjectorNode(Node):
         if self._waiting_since is not None:
             self._waiting_since = None
             self.get_logger().info(f"sim found at sim time {self._sim_time:.3f} s")
+        if self._adopt_pending:
+            self._read_sim_fault()
+            return
         request = SetParametersAtomically.Request(parameters=[
             Parameter(name, Parameter.Type.DOUBLE_ARRAY, value).to_parameter_msg()
             for name, value in self._desired.knob_values().items()
@@ -196,6 +211,54 @@ class FaultInjectorNode(Node):
         future = self._client.call_async(request)
         self._in_flight = (self._desired, self._desired_source, time.monotonic(), future)
         future.add_done_callback(self._on_sim_answer)
+
+    # ---- adopting the sim's fault at start-up ---------------------------------------------------
+
+    def _read_sim_fault(self) -> None:
+        """Ask the sim for its knob parameters once (again after a timeout); the answer decides the start-up fault."""
+        if self._adopt_request is not None:
+            sent, future = self._adopt_request
+            if time.monotonic() - sent < APPLY_TIMEOUT:
+                return
+            self._knob_client.remove_pending_request(future)
+            self.get_logger().error(f"{self._knob_client.srv_name} did not answer within {APPLY_TIMEOUT} s; retrying")
+        if not self._knob_client.service_is_ready():
+            return
+        future = self._knob_client.call_async(GetParameters.Request(names=list(KNOBS)))
+        self._adopt_request = (time.monotonic(), future)
+        future.add_done_callback(self._on_sim_fault)
+
+    def _on_sim_fault(self, future: Future) -> None:
+        if self._adopt_request is None or self._adopt_request[1] is not future or not self._adopt_pending:
+            return  # abandoned after a timeout, or a fault was set meanwhile
+        self._adopt_request = None
+        self._adopt_pending = False
+        values = future.result().values
+        try:
+            if len(values) != len(KNOBS):
+                raise FaultError(f"the sim declares {len(values)} of the {len(KNOBS)} fault parameters")
+            spec = FaultSpec.from_knob_values(
+                {name: parameter_value_to_python(value) for name, value in zip(KNOBS, values)}, self._desired)
+        except FaultError as error:
+            self.get_logger().warning(f"the sim's arm shows no fault of the catalogue ({error}); "
+                                      f"applying the start-up fault {self._desired.name!r}")
+            self._sync()
+            return
+        if spec.name == "none":
+            self._sync()
+            return
+        passed = self._schedule.due(self._sim_time) if self._sim_time is not None else None
+        if passed is not None and passed.fault != spec.name:
+            self.get_logger().warning(f"schedule {passed.entry!r} is past; the sim's fault {spec.name!r} is kept")
+        self.get_logger().info(f"the sim already has fault {spec.name!r} ({spec.settings()}): adopting it")
+        self._switch_source = "sim"
+        result = self.set_parameters_atomically([  # one switch, not one per setting
+            Parameter(name, value=list(value) if isinstance(value, tuple) else value)
+            for name, field in FAULT_PARAMETERS.items() for value in [getattr(spec, field)]])
+        self._switch_source = "parameter"
+        if not result.successful:
+            self.get_logger().error(f"adopting the sim's fault {spec.name!r} refused: {result.reason}")
+            self._sync()
 
     def _on_sim_answer(self, future: Future) -> None:
         if self._in_flight is None or self._in_flight[3] is not future:
