@@ -28,7 +28,7 @@ setup(
             "fault_injector = winflow_ros.nodes.fault_injector_node:main",
             "policy_node = winflow_ros.nodes.policy_node:main",
             "recorder = winflow_ros.nodes.recorder_node:main",
-            "analyze = winflow_ros.analysis:main",
+            "analyze = winflow_ros.analysis.cli:main",
             "reindex = winflow_ros.bags.bag_repair:main",
             "benchmark = winflow_ros.benchmark.cli:main",
         ],

@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_learning import default_config, paired_difference, parse_config  # noqa: E402
 from winflow_ros.env import task  # noqa: E402
-from winflow_ros.benchmark import metrics  # noqa: E402
+from winflow_ros.analysis import metrics  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
 from winflow_ros.benchmark.spec import DEFAULT_EVAL_SEED, derived_seed  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
@@ -233,7 +233,7 @@ def print_tables(runs: list[dict[str, Any]], base: dict[str, Any], configs: list
     references = [name for name in ("fresh SAC", "transferred SAC", "fresh WINFlowNets") if name in present]
     for fault in args.faults:
         fault_runs = [run for run in runs if run["fault"] == fault]
-        # Recovery (benchmark.metrics): within 10 % of the fresh SAC level's margin over zero torque on
+        # Recovery (analysis.metrics): within 10 % of the fresh SAC level's margin over zero torque on
         # these evaluation episodes, and staying there for 2 evaluations.
         fresh = [final(run) for run in fault_runs if run["name"] == "fresh SAC"]
         threshold = (metrics.recovery_threshold(statistics.fmean(fresh), zero_torque[fault]) if fresh else None)

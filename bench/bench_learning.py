@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from winflow_ros.env import task  # noqa: E402
 from winflow_ros.env.gym_env import make_env  # noqa: E402
-from winflow_ros.analysis import SAMPLED_EPISODES  # noqa: E402
+from winflow_ros.analysis.metrics import SAMPLED_EPISODES  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.networks import NATIVE_BF16_FLAGS, cpu_flags, matmul_precision, resolve_precision  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402

@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO))
 from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.trainer import run_episode  # noqa: E402
-from winflow_ros.main_job import Child, node_command, run_environment  # noqa: E402
+from winflow_ros.main_job.children import Child, node_command, run_environment  # noqa: E402
 from winflow_ros.nodes.policy_node import CONFIG_FIELDS  # noqa: E402
 
 CONFIG = REPO / "config"

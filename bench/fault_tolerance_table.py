@@ -3,7 +3,7 @@
 Run from the repository root (about 1 min per run on 2 busy cores):
   .venv/bin/python bench/fault_tolerance_table.py [--repeats 2] [--targets sim policy fault_injector recorder main_job]
 
-Each run for a node starts the system as the main job does (main_job.node_command with the config/
+Each run for a node starts the system as the main job does (main_job.children.node_command with the config/
 files: recorder, sim in lockstep, fault injector, policy with a warm-up of 300 steps and a checkpoint
 every 10 episodes), switches on actuator_damage once the dual phase has begun, waits a random
 1-6 s, SIGKILLs the node's process group and restarts it with the same command (the recorder into
@@ -44,7 +44,8 @@ from ros_helpers import node_processes_on_domain  # noqa: E402
 from winflow_common import graph  # noqa: E402
 from winflow_common.graph import call_service  # noqa: E402
 from winflow_common.processes import StopRequest  # noqa: E402
-from winflow_ros import main_job  # noqa: E402
+from winflow_ros.main_job.children import Child, config_dir, node_command, run_environment  # noqa: E402
+from winflow_ros.main_job.monitor import FAULT_SERVICE, MATCHED_SERVICE, PAUSE_SERVICE, Monitor  # noqa: E402
 
 WARMUP = 300
 CHECKPOINT_EVERY = 10  # episodes (500 env steps): the policy's periodic checkpoints in these runs
@@ -70,13 +71,13 @@ def bag_episodes(bag: Path) -> tuple[list[dict], int | None, int | None]:
 
 
 class System:
-    """The four node processes of a run, a monitor node (main_job.Monitor) and a joint_states clock."""
+    """The four node processes of a run, a monitor node (main_job.monitor.Monitor) and a joint_states clock."""
 
     def __init__(self, out: Path, domain: int) -> None:
         self.out = out
-        self.env = main_job.run_environment(domain)
+        self.env = run_environment(domain)
         os.environ.update({k: self.env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-        configs = main_job.config_dir()
+        configs = config_dir()
         self.overrides = {
             "recorder": {"output": out / "bag", "storage": "mcap"},
             "sim": {"mode": "lockstep", "seed": 0},
@@ -86,19 +87,19 @@ class System:
         }
         self.specs = {spec.key: spec for spec in graph.NODES}
         self.configs = configs
-        self.children: dict[str, main_job.Child] = {}
+        self.children: dict[str, Child] = {}
         self.bags = [out / "bag"]
         rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-        self.monitor = main_job.Monitor(StopRequest())
+        self.monitor = Monitor(StopRequest())
         self.joint_times: list[tuple[float, int]] = []  # (wall time, stamp): the sim republishes idle states
         self.monitor.node.create_subscription(JointState, "joint_states", lambda m: self.joint_times.append(
             (time.time(), m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)), 100)
         self._sim_params = self.monitor.node.create_client(GetParameters, "/reacher_sim/get_parameters")
 
-    def child(self, key: str, generation: int = 0) -> main_job.Child:
+    def child(self, key: str, generation: int = 0) -> Child:
         spec = self.specs[key]
-        command = main_job.node_command(spec.module, self.configs / spec.params_file, self.overrides[key])
-        return main_job.Child(key, command, self.out / f"{key}{generation}.log")
+        command = node_command(spec.module, self.configs / spec.params_file, self.overrides[key])
+        return Child(key, command, self.out / f"{key}{generation}.log")
 
     def start(self) -> None:
         m = self.monitor
@@ -106,9 +107,9 @@ class System:
             self.children[key] = self.child(key)
             self.children[key].start(self.env)
             if key == "recorder":
-                self.wait("the recorder", lambda: m.service_ready(main_job.MATCHED_SERVICE))
-        self.wait("sim and injector", lambda: m.service_ready(main_job.PAUSE_SERVICE)
-                  and m.service_ready(main_job.FAULT_SERVICE))
+                self.wait("the recorder", lambda: m.service_ready(MATCHED_SERVICE))
+        self.wait("sim and injector", lambda: m.service_ready(PAUSE_SERVICE)
+                  and m.service_ready(FAULT_SERVICE))
         m.pause_sim(True)
         self.children["policy"] = self.child("policy")
         self.children["policy"].start(self.env)
@@ -212,7 +213,7 @@ def run_main_job(rng: random.Random, out: Path, domain: int) -> dict:
     """SIGKILL the main job in its dual phase: do its nodes go, is its bag readable?"""
     command = [sys.executable, "-m", "winflow_ros.main_job", "--steps", "3000", "--warmup-steps", str(WARMUP),
                "--fault", FAULT, "--fault-at", "0.3", "--domain-id", str(domain), "--out", str(out)]
-    env = dict(main_job.run_environment(domain))
+    env = dict(run_environment(domain))
     log = open(out.parent / f"{out.name}_main_job.log", "wb")
     job = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     deadline = time.monotonic() + 400

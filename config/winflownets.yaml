@@ -1,11 +1,13 @@
-# WINFlowNets learning-core defaults: one plain mapping of WINFlowNetsConfig fields
-# (winflow_ros/flownets/config.py; docs/learning.md says what each does and why this value).
-# The policy node's ROS parameter file is made from the same fields. A test keeps this file
-# equal to the dataclass defaults.
+# WINFlowNets learning-core defaults: one plain mapping of WINFlowNetsConfig fields.
+# GENERATED from winflow_ros/flownets/config.py (the one source of these defaults) by
+# `python -m winflow_ros.nodes.policy_params`, which also makes config/policy.yaml; a test keeps them equal.
+# docs/learning.md says what each field does and why this value.
+
+# ==== the method ====
 
 # method and seed
 variant: winflownets            # winflownets | cflownets | winflownets_v1 | winflownets_v2
-seed: 0
+seed: 0                         # seeds network initialisation, action sampling and replay sampling
 
 # flow reward R > 0 from the dense Reacher reward r
 flow_reward: exp_return         # exp_return: R(tau) = exp(flow_beta * discounted return) | exp_dense | sparse_terminal
@@ -13,7 +15,6 @@ flow_beta: 100.0                # exp_return: inverse temperature; log F = flow_
 discount: 0.99                  # exp_return: gamma; < 1 bootstraps through the 50-step time limit
 target_update_rate: 0.005       # exp_return: Polyak rate of the copy of F that gives the outflow
 control_cost: 1.0               # exp_return: edge reward of a retrieved parent, -distance - control_cost |u|^2
-inflow_edges: retrieved         # exp_return: observed edge + G's K parents in one inflow | observed (no G) | per_edge
 reward_temperature: 0.1         # exp_dense: R = exp(r / reward_temperature) per step (additive flows)
 sparse_reward_min: 0.01         # sparse_terminal: R = max(1 - final distance, sparse_reward_min)
 flow_reward_scale: 1.0          # exp_dense, sparse_terminal: lambda = flow_reward_scale * (flow_actions + 1)
@@ -23,30 +24,24 @@ flow_eps: 1.0                   # exp_dense, sparse_terminal: epsilon in log(eps
 candidate_actions: 1000         # M: uniform candidates per action selection
 flow_actions: 4                 # K: uniform actions per state in the flow-matching loss (exp_return: G parents)
 outflow_actions: 32             # exp_return: uniform child actions per state in the outflow
-outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)
-outflow_local_width: 0.2        # exp_return: half-width of the box around a_{t+1} they are drawn in
-outflow_refine_actions: 0       # exp_return: child actions in the box around the best child found (a local search for the max)
 
 # networks (ReLU MLPs)
-flow_hidden: 128
-flow_layers: 2
-flow_heads: 1                   # exp_return: members of F; the flow is their minimum (2: clipped double estimates)
-flow_layer_norm: false          # LayerNorm before every ReLU of F
-retrieval_hidden: 128
-retrieval_layers: 3
+flow_hidden: 128                # units per hidden layer of F
+flow_layers: 2                  # hidden layers of F
+retrieval_hidden: 128           # units per hidden layer of G
+retrieval_layers: 3             # hidden layers of G
 matmul_precision: auto          # float32 matrix products: auto (bf16 where the CPU has native bf16, else ieee) | bf16 | ieee
 
 # optimisation (Adam)
-flow_lr: 0.001
-retrieval_lr: 0.0003
+flow_lr: 0.001                  # Adam learning rate of F
+retrieval_lr: 0.0003            # Adam learning rate of G after the warm-up ramp
 retrieval_lr_start: 0.00003     # G's warm-up learning rate ramps linearly from here to retrieval_lr
 flow_batch: transitions         # transitions (uniform single steps) | episodes (whole trajectories, CFlowNets)
 flow_batch_size: 256            # transitions per flow update (flow_batch: transitions)
 flow_batch_episodes: 4          # trajectories per flow update (flow_batch: episodes)
-flow_updates_per_episode: 50
-flow_nstep: 1                   # exp_return: outflow of s' from n - 1 stored steps of its episode, then F's soft value
-retrieval_batch_size: 256
-retrieval_updates_per_episode: 10
+flow_updates_per_episode: 50    # F updates after each dual-phase episode
+retrieval_batch_size: 256       # transitions per G update
+retrieval_updates_per_episode: 10  # G updates after each training episode
 
 # data and phases
 buffer_capacity: 1000000        # transitions per replay buffer
@@ -57,12 +52,31 @@ pretrain_updates: 2000          # cflownets: G updates before it is frozen
 # fault detection on G's error (CUSUM) and the reaction to a detection (docs/learning.md, "Adapting to faults")
 detector_threshold: 8.0         # CUSUM threshold, in spreads of the log G error of a fresh episode
 detector_drift: 1.0             # CUSUM drift per episode, in spreads (below 3)
-reaction: true                # react to a detection (false: detect only)
+reaction: true                  # react to a detection (false: detect only)
 adapt_steps: 5000               # env steps of reaction after a detection (0: none)
 adapt_recent_fraction: 0.5      # share of each F and G batch drawn from the transitions since the change
 adapt_target_rate: 0.005        # Polyak rate of F's outflow copy while reacting
 adapt_retrieval_updates: 50     # G updates per episode while reacting (a short G warm-up on the new arm)
 adapt_retrieval_recent_fraction: 1.0  # share of each G batch drawn from the transitions since the change
-adapt_replace_stale_edges: false # steps from before the change: G's retrieved parents instead of the observed edge
-adapt_sampling_temperature: 1.0 # training actions drawn from softmax(beta F / this) while reacting (1: as always)
 adapt_flow_updates_per_episode: 50  # F updates per episode while reacting
+
+# ==== probes and ablations: their defaults leave the method as it is ====
+
+# flow reward R > 0 from the dense Reacher reward r
+inflow_edges: retrieved         # exp_return: observed edge + G's K parents in one inflow | observed (no G) | per_edge
+
+# sampling
+outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)
+outflow_local_width: 0.2        # exp_return: half-width of the box around a_{t+1} they are drawn in
+outflow_refine_actions: 0       # exp_return: child actions in the box around the best child found (a local search for the max)
+
+# networks (ReLU MLPs)
+flow_heads: 1                   # exp_return: members of F; the flow is their minimum (2: clipped double estimates)
+flow_layer_norm: false          # LayerNorm before every ReLU of F
+
+# optimisation (Adam)
+flow_nstep: 1                   # exp_return: outflow of s' from n - 1 stored steps of its episode, then F's soft value
+
+# fault detection on G's error (CUSUM) and the reaction to a detection (docs/learning.md, "Adapting to faults")
+adapt_replace_stale_edges: false  # steps from before the change: G's retrieved parents instead of the observed edge
+adapt_sampling_temperature: 1.0  # training actions drawn from softmax(beta F / this) while reacting (1: as always)

@@ -15,7 +15,7 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PointStamped
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -27,12 +27,12 @@ from visualization_msgs.msg import Marker, MarkerArray
 from sim_bridge.arm import JOINT_NAMES, link_points
 from sim_bridge.faults import KNOBS
 from sim_bridge.physics import ArmState, ReacherPhysics, validate_action
+from sim_bridge.sim_parameters import PARAMETERS
 from winflow_common import graph
 from winflow_common.graph import qos
 from winflow_common.node_main import InvalidParameterError, spin_node
 
 NODE_NAME = graph.NODE["sim"].name
-MODES = ("lockstep", "realtime")
 WORLD_FRAME = "world"
 DIAGNOSTICS_PERIOD = 1.0  # s (wall)
 DROP_WARNING_PERIOD = 2.0  # s (wall) between two warnings about dropped commands
@@ -77,7 +77,7 @@ class ReacherSimNode(Node):
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, graph.DIAGNOSTICS.name, qos(graph.DIAGNOSTICS))
         self._marker_pub = self.create_publisher(MarkerArray, graph.ARM_MARKERS.name,
                                                  qos(graph.ARM_MARKERS))
-        self._last_messages = self._state_messages(self._physics.state())
+        self._last_messages = state_messages(self._physics.state())
         self.create_subscription(Float64MultiArray, graph.JOINT_COMMANDS.name, self._on_command, qos(graph.JOINT_COMMANDS))
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(SetBool, "~/pause", self._on_pause)
@@ -98,44 +98,10 @@ class ReacherSimNode(Node):
     # ---- parameters -------------------------------------------------------------------------
 
     def _declare_parameters(self) -> None:
-        def descriptor(description: str, *, constraints: str = "", floats: tuple[float, float] | None = None,
-                       ints: tuple[int, int] | None = None) -> ParameterDescriptor:
-            result = ParameterDescriptor(description=description, additional_constraints=constraints)
-            if floats is not None:
-                result.floating_point_range = [FloatingPointRange(from_value=floats[0], to_value=floats[1])]
-            if ints is not None:
-                result.integer_range = [IntegerRange(from_value=ints[0], to_value=ints[1], step=1)]
-            return result
-
-        self.declare_parameter("mode", "lockstep", descriptor(
-            "lockstep: one control step per valid command; realtime: a timer steps at rate_hz, last command held",
-            constraints="lockstep or realtime"))
-        self.declare_parameter("rate_hz", 50.0, descriptor(
-            "realtime mode: control steps per wall second (50 = real time, one step is 0.02 s of sim time)",
-            floats=(1.0, 1000.0)))
-        self.declare_parameter("seed", 0, descriptor(
-            "seed of the arm pose and target; setting it (even to the same value) reseeds the next ~/reset",
-            ints=(0, 2**31 - 1)))
-        self.declare_parameter("command_timeout", 0.5, descriptor(
-            "realtime mode watchdog: zero torque once no valid command came for this many wall seconds",
-            floats=(0.01, 60.0)))
-        self.declare_parameter("republish_period", 0.5, descriptor(
-            "lockstep mode heartbeat: while no command arrives the current state is re-published (same stamp) "
-            "about this often, in wall seconds", floats=(0.01, 60.0)))
-        self.declare_parameter("marker_rate_hz", 5.0, descriptor(
-            "arm_markers (visualization_msgs/MarkerArray of the current state for RViz and Foxglove) per wall "
-            "second; 0 publishes none", floats=(0.0, 100.0)))
-        for knob in KNOBS.values():  # the fault knobs of the arm, one parameter each
-            knob_descriptor = descriptor(knob.description, constraints=knob.constraints)
-            if knob.neutral:
-                self.declare_parameter(knob.name, list(knob.neutral), knob_descriptor)
-                continue
-            # An empty default would be typed as a byte array; declare the type, then set [].
-            declared = self.declare_parameter(knob.name, Parameter.Type.DOUBLE_ARRAY, knob_descriptor)
-            if declared.type_ == Parameter.Type.NOT_SET:
-                self.set_parameters([Parameter(knob.name, Parameter.Type.DOUBLE_ARRAY, [])])
+        for parameter in PARAMETERS.values():
+            parameter.declare(self)
         # Start-up values (parameter file, command line) pass the same checks as runtime sets.
-        checked = self._validate_parameters(self.get_parameters(["mode", *KNOBS]))
+        checked = self._validate_parameters(self.get_parameters([p.name for p in PARAMETERS.values() if p.check]))
         if not checked.successful:
             raise InvalidParameterError(checked.reason)
 
@@ -148,10 +114,9 @@ class ReacherSimNode(Node):
             try:
                 if parameter.name == "use_sim_time" and parameter.value:
                     raise ValueError("reacher_sim is the clock source (/clock); use_sim_time must stay false")
-                if parameter.name == "mode" and parameter.value not in MODES:
-                    raise ValueError(f"mode {parameter.value!r} is not one of {', '.join(MODES)}")
-                if parameter.name in KNOBS:
-                    KNOBS[parameter.name].check(list(parameter.value))
+                declared = PARAMETERS.get(parameter.name)
+                if declared is not None and declared.check is not None:
+                    declared.check(parameter.value)
             except ValueError as error:  # FaultError is a ValueError
                 return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
@@ -162,7 +127,7 @@ class ReacherSimNode(Node):
         self._apply_fault_parameters([name for name in KNOBS if name in names])
         if "seed" in names:
             self._pending_seed = self._param("seed")
-        if names & {"mode", "rate_hz", "republish_period", "marker_rate_hz"}:
+        if any(PARAMETERS[name].retimes for name in names if name in PARAMETERS):
             self._configure_timers()
 
     def _apply_fault_parameters(self, names: list[str]) -> None:
@@ -231,21 +196,8 @@ class ReacherSimNode(Node):
     # ---- publishing -------------------------------------------------------------------------
 
     def _publish_state(self, state: ArmState) -> None:
-        self._last_messages = self._state_messages(state)
+        self._last_messages = state_messages(state)
         self._publish(*self._last_messages)
-
-    def _state_messages(self, state: ArmState) -> tuple[Clock, JointState, PointStamped, PointStamped]:
-        """The messages of one state: /clock first, then joint_states, target, fingertip, one stamp."""
-        stamp = _stamp(state.time)
-        joints = JointState()
-        joints.header.stamp = stamp
-        joints.name = list(JOINT_NAMES)
-        joints.position = state.qpos.tolist()
-        joints.velocity = state.qvel.tolist()
-        joints.effort = state.joint_torque.tolist()
-        target = self._point(stamp, state.target)
-        fingertip = self._point(stamp, state.fingertip)
-        return Clock(clock=stamp), joints, target, fingertip
 
     def _publish(self, clock: Clock, joints: JointState, target: PointStamped, fingertip: PointStamped) -> None:
         self._clock_pub.publish(clock)  # first: a node on sim time sees the time before the state stamped with it
@@ -253,14 +205,6 @@ class ReacherSimNode(Node):
         self._target_pub.publish(target)
         self._fingertip_pub.publish(fingertip)
         self._published_since_heartbeat = True
-
-    @staticmethod
-    def _point(stamp: Time, position: np.ndarray) -> PointStamped:
-        point = PointStamped()
-        point.header.stamp = stamp
-        point.header.frame_id = WORLD_FRAME
-        point.point.x, point.point.y, point.point.z = (float(v) for v in position)
-        return point
 
     def _publish_markers(self) -> None:
         """The arm of the last published state as markers, stamped with its sim time (a wall-clock timer:
@@ -331,6 +275,28 @@ class ReacherSimNode(Node):
         response.success = True
         response.message = "paused" if self._paused else "running"
         return response
+
+
+def state_messages(state: ArmState) -> tuple[Clock, JointState, PointStamped, PointStamped]:
+    """The messages of one state: /clock first, then joint_states, target, fingertip, one stamp."""
+    stamp = _stamp(state.time)
+    joints = JointState()
+    joints.header.stamp = stamp
+    joints.name = list(JOINT_NAMES)
+    joints.position = state.qpos.tolist()
+    joints.velocity = state.qvel.tolist()
+    joints.effort = state.joint_torque.tolist()
+    target = _point(stamp, state.target)
+    fingertip = _point(stamp, state.fingertip)
+    return Clock(clock=stamp), joints, target, fingertip
+
+
+def _point(stamp: Time, position: np.ndarray) -> PointStamped:
+    point = PointStamped()
+    point.header.stamp = stamp
+    point.header.frame_id = WORLD_FRAME
+    point.point.x, point.point.y, point.point.z = (float(v) for v in position)
+    return point
 
 
 def arm_markers(joints: JointState, target: Point) -> MarkerArray:

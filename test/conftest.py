@@ -11,12 +11,16 @@ import signal
 
 import pytest
 
-from ros_helpers import node_processes_on_domain
+from ros_helpers import TEST_SESSION_VARIABLE, node_processes_on_domain
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 # 1..200, apart for parallel test sessions on one machine (from the pid) and for each module.
 _domains = itertools.count(os.getpid() % 200)
 os.environ["ROS_DOMAIN_ID"] = str(1 + next(_domains) % 200)
+# Inherited by every process the tests start: the leak check below kills only those, never a user's run
+# (a long benchmark or main job) that happens to use the same domain.
+SESSION = str(os.getpid())
+os.environ[TEST_SESSION_VARIABLE] = SESSION
 
 try:
     import torch
@@ -32,7 +36,7 @@ def ros_domain_of_its_own():
     domain = str(1 + next(_domains) % 200)
     os.environ["ROS_DOMAIN_ID"] = domain
     yield domain
-    leaked = node_processes_on_domain(domain)
+    leaked = node_processes_on_domain(domain, SESSION)
     for pid, _ in leaked:
         try:
             os.kill(pid, signal.SIGKILL)

@@ -63,10 +63,15 @@ def wait_until(predicate: Callable[[], bool], timeout: float, spin: Callable[[],
 NODE_LAUNCHES = (b"\0-m\0winflow_ros.", b"\0-m\0sim_bridge.")  # how the tests and the main job start nodes
 
 
-def node_processes_on_domain(domain: str) -> list[tuple[int, str]]:
-    """(pid, command line) of `python -m` node processes of this project whose ROS_DOMAIN_ID is `domain`."""
+TEST_SESSION_VARIABLE = "WINFLOW_TEST_SESSION"  # set by conftest: marks the processes a test session started
+
+
+def node_processes_on_domain(domain: str, session: str | None = None) -> list[tuple[int, str]]:
+    """(pid, command line) of `python -m` node processes of this project whose ROS_DOMAIN_ID is `domain`;
+    with `session`, only those started by that test session (a user's run on the same domain is not ours)."""
     found = []
     marker = f"ROS_DOMAIN_ID={domain}".encode()
+    session_marker = None if session is None else f"{TEST_SESSION_VARIABLE}={session}".encode()
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
             continue
@@ -75,7 +80,8 @@ def node_processes_on_domain(domain: str) -> list[tuple[int, str]]:
             environ = (proc / "environ").read_bytes().split(b"\0")
         except OSError:  # gone meanwhile, or not ours to read
             continue
-        if marker in environ and any(launch in cmdline for launch in NODE_LAUNCHES):
+        if marker in environ and (session_marker is None or session_marker in environ) and any(
+                launch in cmdline for launch in NODE_LAUNCHES):
             found.append((int(proc.name), cmdline.replace(b"\0", b" ").decode(errors="replace").strip()))
     return found
 

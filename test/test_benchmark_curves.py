@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
+from winflow_ros.analysis.metrics import SampleEfficiencySettings, ci_width
 from winflow_ros.benchmark import cli
-from winflow_ros.benchmark.metrics import SampleEfficiencySettings, ci_width
-from winflow_ros.benchmark.report import fit_start, fitted_range, load_groups
+from winflow_ros.benchmark.curve_groups import load_groups
+from winflow_ros.benchmark.figures import fit_start, fitted_range
 from winflow_ros.benchmark.results import ResultStore, build_summary
 
 STEPS, EVAL_EVERY = 10_000, 1_000

@@ -1,10 +1,10 @@
-"""The paper's metrics (winflow_ros.benchmark.metrics) on hand-made curves, edge cases included."""
+"""The paper's metrics (winflow_ros.analysis.metrics) on hand-made curves, edge cases included."""
 import math
 
 import numpy as np
 import pytest
 
-from winflow_ros.benchmark.metrics import (
+from winflow_ros.analysis.metrics import (
     SampleEfficiencySettings,
     ci_width,
     curve_metrics,

@@ -6,7 +6,7 @@ chosen so the table entries can be computed by hand.
 import numpy as np
 import pytest
 
-from winflow_ros.benchmark.metrics import SampleEfficiencySettings, ci_width
+from winflow_ros.analysis.metrics import SampleEfficiencySettings, ci_width
 from winflow_ros.benchmark.report import write_report
 from winflow_ros.benchmark.results import ResultStore, build_summary
 

@@ -16,7 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from test_benchmark_runs import Interrupt, interrupting_progress, tiny_spec
 from winflow_ros.benchmark.runs import execute_chain, execute_run
 from winflow_ros.benchmark.sweep import sweep_line
-from winflow_ros.benchmark.tensorboard import RunBoard, scalar_group
+from winflow_ros.control.telemetry import RunBoard, scalar_group
 
 REPO = Path(__file__).resolve().parents[1]
 RUN_ID = "winflownets__actuator_damage__s0"

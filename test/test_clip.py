@@ -13,7 +13,9 @@ from rosbags.typesys import Stores, get_typestore
 
 from sim_bridge.physics import ReacherPhysics
 from winflow_common.graph import EpisodeRecord, FaultEventRecord
-from winflow_ros import analysis, clip
+from winflow_ros.analysis import cli, clip, clip_episodes, clip_render
+from winflow_ros.analysis.bag_reader import read_bag
+from winflow_ros.analysis.summary import summarize
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 STRING, JOINTS, POINT = "std_msgs/msg/String", "sensor_msgs/msg/JointState", "geometry_msgs/msg/PointStamped"
@@ -95,12 +97,12 @@ def bag(tmp_path_factory) -> Path:
     return designed_bag(tmp_path_factory.mktemp("clip") / "bag")
 
 
-def _switches(bag: Path) -> list[clip.Switch]:
-    return analysis.clip_switches(analysis.summarize(analysis.read_bag(bag)))
+def _switches(bag: Path) -> list[clip_episodes.Switch]:
+    return clip.clip_switches(summarize(read_bag(bag)))
 
 
 def test_the_columns_are_the_rounds_around_the_switch_on_the_same_targets(bag):
-    [(label, columns)] = clip.choose_columns(clip.read_episode_records(bag), _switches(bag), rows=ROWS)
+    [(label, columns)] = clip_episodes.choose_columns(clip_episodes.read_episode_records(bag), _switches(bag), rows=ROWS)
     assert label == "actuator_damage (scale=0.25)"
     assert [c.title for c in columns] == ["before the switch", "right after the switch", "adapted (end of its segment)"]
     assert [[(r.evaluation_round, r.evaluation_index) for r in c.episodes] for c in columns] == [
@@ -111,13 +113,13 @@ def test_a_clip_replays_the_recorded_arm_in_mp4_and_a_still_strip(bag, tmp_path)
     result, why_not = clip.write_clip(bag, tmp_path, _switches(bag), rows=ROWS)
     assert result is not None, why_not
     assert result.backend in clip.GL_BACKENDS
-    hold = clip.FPS // 5
+    hold = clip_render.FPS // 5
     assert result.frames == ROWS * (51 + hold)  # the reset state and 50 steps per episode, then a short hold
     frames = np.array(imageio.mimread(result.mp4, memtest=False))
-    height = clip.LABEL_HEIGHT + clip.PANEL_HEIGHT
-    assert frames.shape == (result.frames, height, 3 * clip.PANEL_WIDTH, 3)
-    arena = frames[:, clip.LABEL_HEIGHT:, :, :].astype(float)
-    panels = [arena[:, :, k * clip.PANEL_WIDTH:(k + 1) * clip.PANEL_WIDTH] for k in range(3)]
+    height = clip_render.LABEL_HEIGHT + clip_render.PANEL_HEIGHT
+    assert frames.shape == (result.frames, height, 3 * clip_render.PANEL_WIDTH, 3)
+    arena = frames[:, clip_render.LABEL_HEIGHT:, :, :].astype(float)
+    panels = [arena[:, :, k * clip_render.PANEL_WIDTH:(k + 1) * clip_render.PANEL_WIDTH] for k in range(3)]
     def changed(a: np.ndarray, b: np.ndarray) -> int:
         return int((np.abs(a - b).max(axis=-1) > 40).sum())  # pixels that differ beyond video compression
 
@@ -126,26 +128,26 @@ def test_a_clip_replays_the_recorded_arm_in_mp4_and_a_still_strip(bag, tmp_path)
     assert changed(panels[0][50], panels[1][50]) > 300
     assert changed(panels[1][50], panels[2][50]) < 30  # rounds 3 and 4 push alike
     strip = imageio.imread(result.strip)
-    assert strip.shape == (height, 3 * clip.PANEL_WIDTH, 3)  # one switch: one row of stills
+    assert strip.shape == (height, 3 * clip_render.PANEL_WIDTH, 3)  # one switch: one row of stills
 
 
 def test_the_report_embeds_the_clip_and_keeps_a_run_section(bag, tmp_path):
     (tmp_path / "report.md").write_text("# old\n\n## Run\n\n```\npython -m winflow_ros.main_job\n```\n")
-    _, report, _ = analysis.analyze(bag, tmp_path)
+    _, report, _ = cli.analyze(bag, tmp_path)
     text = report.read_text()
-    assert f"![the arm before and after each fault switch]({clip.CLIP_STRIP})" in text
-    assert f"[{clip.CLIP_MP4}]({clip.CLIP_MP4})" in text and (tmp_path / clip.CLIP_MP4).stat().st_size > 10_000
+    assert f"![the arm before and after each fault switch]({clip_render.CLIP_STRIP})" in text
+    assert f"[{clip_render.CLIP_MP4}]({clip_render.CLIP_MP4})" in text and (tmp_path / clip_render.CLIP_MP4).stat().st_size > 10_000
     assert text.count("## Run") == 1 and text.rstrip().endswith("```") and "# old" not in text
     assert json.loads((tmp_path / "summary.json").read_text())["fault"] == "actuator_damage"
 
 
 def test_without_the_clip_option_or_the_arm_topics_there_is_no_clip(bag, tmp_path):
-    _, report, _ = analysis.analyze(bag, tmp_path / "off", clip=False)
-    assert "arm_clip" not in report.read_text() and not (tmp_path / "off" / clip.CLIP_MP4).exists()
+    _, report, _ = cli.analyze(bag, tmp_path / "off", clip=False)
+    assert "arm_clip" not in report.read_text() and not (tmp_path / "off" / clip_render.CLIP_MP4).exists()
     no_target = designed_bag(tmp_path / "no_target_bag", with_target=False)
-    _, report, _ = analysis.analyze(no_target, tmp_path / "no_target")
+    _, report, _ = cli.analyze(no_target, tmp_path / "no_target")
     assert "No clip of the arm: the bag has no target topic to replay." in report.read_text()
-    assert not (tmp_path / "no_target" / clip.CLIP_MP4).exists()
+    assert not (tmp_path / "no_target" / clip_render.CLIP_MP4).exists()
 
 
 def test_without_a_round_before_the_switch_the_training_episodes_before_it_are_shown():
@@ -156,11 +158,11 @@ def test_without_a_round_before_the_switch_the_training_episodes_before_it_are_s
     rounds = [EpisodeRecord(episode=10, env_steps=500, episode_return=-12.0, phase="dual", evaluation=True,
                             evaluation_round=1, evaluation_index=k, sim_time=11.0 + k, wall_time=11.0 + k)
               for k in range(3)]
-    [(_, columns)] = clip.choose_columns(training + rounds, [clip.Switch("actuator_damage", 500, 10.5)], rows=2)
+    [(_, columns)] = clip_episodes.choose_columns(training + rounds, [clip_episodes.Switch("actuator_damage", 500, 10.5)], rows=2)
     assert [c.title for c in columns] == ["before the switch", "right after the switch"]
     assert [r.env_steps for r in columns[0].episodes] == [450, 500] and not columns[0].episodes[0].evaluation
     assert [r.evaluation_index for r in columns[1].episodes] == [0, 1]
-    assert "training episode" in clip._panel_lines(columns[0], "actuator_damage", columns[0].episodes[0])[-1]
+    assert "training episode" in clip_render._panel_lines(columns[0], "actuator_damage", columns[0].episodes[0])[-1]
 
 
 def test_without_a_working_gl_the_report_says_so_in_one_line(bag, tmp_path, monkeypatch):
@@ -168,6 +170,6 @@ def test_without_a_working_gl_the_report_says_so_in_one_line(bag, tmp_path, monk
     result, why_not = clip.write_clip(bag, tmp_path, _switches(bag), rows=ROWS)
     assert result is None and why_not.startswith("no OpenGL for offscreen rendering (no_such_gl: ")
     assert "\n" not in why_not
-    _, report, _ = analysis.analyze(bag, tmp_path / "report")
+    _, report, _ = cli.analyze(bag, tmp_path / "report")
     text = report.read_text()
     assert "No clip of the arm: no OpenGL for offscreen rendering" in text and "## Fault switches" in text

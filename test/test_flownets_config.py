@@ -73,6 +73,17 @@ def test_defaults_file_equals_dataclass_defaults():
     assert set(yaml.safe_load(DEFAULTS_FILE.read_text())) == {f.name for f in dataclasses.fields(WINFlowNetsConfig)}
 
 
+def test_defaults_file_is_generated_from_the_dataclass():
+    """config/winflownets.yaml is defaults_yaml(): the dataclass is the one source of every default and its help."""
+    from winflow_ros.flownets.config import defaults_yaml
+
+    assert DEFAULTS_FILE.read_text() == defaults_yaml(), "stale: run python -m winflow_ros.nodes.policy_params"
+    probes = set(WINFlowNetsConfig.probe_fields())
+    assert probes and probes.isdisjoint(WINFlowNetsConfig.method_fields())
+    assert probes | set(WINFlowNetsConfig.method_fields()) == {f.name for f in dataclasses.fields(WINFlowNetsConfig)}
+    assert all(WINFlowNetsConfig.field_help().values())
+
+
 def test_paper_preset_lists_every_field_and_is_the_additive_episode_setting():
     import yaml
 

@@ -7,18 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from winflow_ros.flownets.losses import (
-    FlowBatch,
-    SoftFlowSettings,
-    flow_matching_loss,
-    flow_reward,
-    local_soft_value,
-    log_inflow,
-    log_outflow,
-    retrieval_loss,
-    soft_flow_matching_loss,
-    trajectory_loss,
-)
+from winflow_ros.flownets.losses import flow_reward
+from winflow_ros.flownets.losses.additive import flow_matching_loss, log_inflow, log_outflow
+from winflow_ros.flownets.losses.batch import FlowBatch, trajectory_loss
+from winflow_ros.flownets.losses.exp_return import SoftFlowSettings, local_soft_value, soft_flow_matching_loss
+from winflow_ros.flownets.losses.retrieval import retrieval_loss
 from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork
 
 
@@ -318,7 +311,7 @@ def test_nstep_outflow_is_the_discounted_stored_rewards_plus_the_bootstrapped_so
 
 
 def test_refined_child_actions_lie_in_the_box_around_the_best_child():
-    from winflow_ros.flownets.losses import refined_child_values
+    from winflow_ros.flownets.losses.exp_return import refined_child_values
 
     seen = []
 

@@ -8,9 +8,9 @@ import yaml
 
 from winflow_common.graph import EpisodeRecord
 from winflow_ros.flownets import WINFlowNetsConfig
-from winflow_ros.main_job import (
-    REPO_ROOT, PhaseClock, default_warmup, learning_overrides, parse_args, repository_relative, ros_parameter_text,
-)
+from winflow_ros.main_job.children import REPO_ROOT, repository_relative, ros_parameter_text
+from winflow_ros.main_job.cli import default_warmup, learning_overrides, parse_args
+from winflow_ros.main_job.pace import PhaseClock
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -94,12 +94,12 @@ def test_the_exported_ros_domain_is_the_default_and_the_job_says_why(tmp_path: P
 
 
 def test_the_eta_is_for_the_whole_run_and_weighs_the_slower_dual_phase() -> None:
-    from winflow_ros.main_job import DUAL_SLOWDOWN, _progress, whole_run_eta
+    from winflow_ros.main_job.pace import DUAL_SLOWDOWN, progress_line, whole_run_eta
 
     warmup = EpisodeRecord(episode=10, env_steps=500, episode_return=-40.0, phase="warmup")
     eta, basis = whole_run_eta(warmup, steps=30_000, warmup_steps=2000, rate=350.0)
     assert eta == pytest.approx(1500 / 350 + 28_000 * DUAL_SLOWDOWN / 350) and "estimated" in basis
     dual = EpisodeRecord(episode=400, env_steps=20_000, episode_return=-6.0, phase="dual")
     assert whole_run_eta(dual, steps=30_000, warmup_steps=2000, rate=50.0) == (200.0, "at the dual-phase rate")
-    line = _progress(warmup, 30_000, 350.0, 2000)
+    line = progress_line(warmup, 30_000, 350.0, 2000)
     assert "500/30000 env steps | episode 10" in line and "eta 9 min 24 s for the whole run" in line

@@ -1,94 +1,26 @@
 """The policy node's online loop without a graph: episodes, resets, the watchdog, staging, training off.
 
 Messages are plain objects shaped like JointState and PointStamped; the ports record what the loop
-sends; the clock is a number the test moves. The DDS tests (test_policy_node.py) cover the wiring.
+sends; the clock is a number the test moves (control_helpers.py). Each part alone: test_control_*.py;
+the DDS tests (test_policy_node.py) cover the wiring.
 """
 import json
-import time
-from dataclasses import dataclass, field
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
+from control_helpers import SIM_TIMEOUT, TINY, Clock, Ports, messages, wait_for
 from winflow_ros.env import task
-from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
-from winflow_ros.control.online import RESEND_AFTER, STATE_PARTS, OnlineLoop, OnlineSettings
-
-TINY = WINFlowNetsConfig(warmup_steps=task.EPISODE_STEPS, candidate_actions=32, flow_actions=2, outflow_actions=4,
-                         flow_updates_per_episode=2, flow_batch_size=32, retrieval_updates_per_episode=2,
-                         retrieval_batch_size=32)
-SIM_TIMEOUT = 3.0
+from winflow_ros.flownets import WINFlowNetsAgent
+from winflow_ros.control.online import OnlineLoop
+from winflow_ros.control.ports import OnlineSettings
+from winflow_ros.control.sim_link import RESEND_AFTER
 
 
 @pytest.fixture(autouse=True)
 def one_thread():
     torch.set_num_threads(1)
-
-
-@dataclass
-class Ports:
-    """The graph as the loop sees it, recorded."""
-
-    service_ready: bool = True
-    commands: list = field(default_factory=list)
-    resets: int = 0
-    reset_seeds: list = field(default_factory=list)
-    abandoned: int = 0
-    records: list = field(default_factory=list)
-    training_returns: list = field(default_factory=list)
-    phases: list = field(default_factory=list)
-    adaptations: list = field(default_factory=list)
-    logs: list = field(default_factory=list)
-
-    def send_command(self, action):
-        self.commands.append(np.asarray(action).copy())
-
-    def request_reset(self, seed=None):
-        if self.service_ready:
-            self.resets += 1
-            self.reset_seeds.append(seed)
-        return self.service_ready
-
-    def abandon_reset(self):
-        self.abandoned += 1
-
-    def publish_episode(self, record, training_return):
-        self.records.append(json.loads(record.to_json()))  # what goes on the topic
-        self.training_returns.append(training_return)
-
-    def publish_phase(self, phase):
-        self.phases.append(phase)
-
-    def publish_adaptation(self, record):
-        self.adaptations.append(json.loads(record.to_json()))
-
-    def log(self, level, message):
-        self.logs.append((level, message))
-
-    def warnings(self, text):
-        return [message for level, message in self.logs if level == "warning" and text in message]
-
-
-class Clock:
-    def __init__(self):
-        self.now = 100.0
-
-    def __call__(self):
-        return self.now
-
-
-def header(stamp):
-    return SimpleNamespace(stamp=SimpleNamespace(sec=stamp // 1_000_000_000, nanosec=stamp % 1_000_000_000))
-
-
-def messages(stamp, rng, joints=("joint0", "joint1")):
-    joint_state = SimpleNamespace(header=header(stamp), name=list(joints), position=list(rng.uniform(-1, 1, 2)),
-                                  velocity=list(rng.uniform(-1, 1, 2)))
-    points = [SimpleNamespace(header=header(stamp), point=SimpleNamespace(x=x, y=y, z=0.01))
-              for x, y in rng.uniform(-0.2, 0.2, (2, 2))]
-    return dict(zip(STATE_PARTS, (joint_state, *points)))
 
 
 class Sim:
@@ -122,13 +54,6 @@ class Sim:
         for _ in range(task.EPISODE_STEPS):
             self.publish()
         wait_for(lambda: len(self.ports.records) > records)
-
-
-def wait_for(condition, timeout=60.0):
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.01)
 
 
 def make_loop(realtime=False, config=TINY, **settings):
@@ -288,16 +213,16 @@ def test_a_reset_waits_for_the_service():
 def test_realtime_trains_in_its_thread_and_the_next_episode_acts_with_the_staged_actor():
     loop, ports, _, sim = make_loop(realtime=True)
     try:
-        first_actor = loop._actor
+        first_actor = loop._training.actor
         sim.episode()  # the warm-up episode, trained by the training thread
         assert ports.records[-1]["phase"] == "warmup" and loop.agent.phase == "dual"
         sim.episode()
         # The episode began after the update: it acted with the refreshed copy and in its phase.
-        assert ports.records[-1]["phase"] == "dual" and loop._actor is not first_actor
+        assert ports.records[-1]["phase"] == "dual" and loop._training.actor is not first_actor
         assert loop.agent.env_steps == 2 * task.EPISODE_STEPS
     finally:
         loop.stop()
-    assert not loop._trainer.is_alive()
+    assert not loop._training.thread.is_alive()
 
 
 def test_loading_a_checkpoint_replaces_the_agent_and_discards_the_episode_in_progress(tmp_path):

@@ -15,8 +15,8 @@ import yaml
 from ros_helpers import node_process, stop_process, wait_until
 from winflow_common.graph import call_service
 from winflow_ros.nodes import policy_params
-from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
-from winflow_ros.nodes.policy_node import CHECKPOINT_FILE, CONFIG_FIELDS, RUNTIME_FIELDS
+from winflow_ros.flownets import RUNTIME_FIELDS, WINFlowNetsAgent, WINFlowNetsConfig
+from winflow_ros.nodes.policy_node import CHECKPOINT_FILE, CONFIG_FIELDS
 
 pytestmark = pytest.mark.ros_graph
 

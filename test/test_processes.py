@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from ros_helpers import REPO_ROOT, node_processes_on_domain, ros_env, wait_until
+from ros_helpers import REPO_ROOT, TEST_SESSION_VARIABLE, node_processes_on_domain, ros_env, wait_until
 from winflow_common.processes import start_process_group, stop_process_group
 
 SLEEPER = "import time; time.sleep(120)"
@@ -69,6 +69,9 @@ def test_a_node_process_is_found_by_its_ros_domain_until_it_stops() -> None:
         wait_until(lambda: [pid for pid, _ in node_processes_on_domain(domain)] == [sim.pid], timeout=10,
                    what="the sim to be found on its domain")
         assert node_processes_on_domain("232") == []
+        # The leak check of conftest asks only for its own session's processes: a user's run is left alone.
+        assert [pid for pid, _ in node_processes_on_domain(domain, os.environ[TEST_SESSION_VARIABLE])] == [sim.pid]
+        assert node_processes_on_domain(domain, "not-this-session") == []
     finally:
         stop_process_group(sim, timeout=10)
     assert node_processes_on_domain(domain) == []

@@ -16,7 +16,12 @@ from rosbags.typesys import Stores, get_typestore
 
 from ros_helpers import node_process, ros_env, stop_process, wait_until
 from winflow_common.graph import EpisodeRecord, FaultEventRecord
-from winflow_ros import analysis
+from winflow_ros.analysis import cli, learning_curve
+from winflow_ros.analysis.bag_reader import read_bag
+from winflow_ros.analysis.records import RunLog
+from winflow_ros.analysis.report import markdown
+from winflow_ros.analysis.summary import summarize
+from winflow_ros.analysis.timeline import evaluation_rounds
 from winflow_ros.nodes.recorder_node import DEFAULT_TOPICS
 
 pytestmark = pytest.mark.ros_graph
@@ -87,7 +92,7 @@ def designed_run() -> list[tuple[str, float, str]]:
 @pytest.mark.parametrize("storage", [StoragePlugin.MCAP, StoragePlugin.SQLITE3])
 def test_analysis_of_a_designed_run(tmp_path: Path, storage: StoragePlugin) -> None:
     bag = write_bag(tmp_path / "bag", storage, designed_run())
-    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=10, tolerance=0.1, reference_levels=LEVELS)
+    png, report, summary = cli.analyze(bag, tmp_path / "report", window=10, tolerance=0.1, reference_levels=LEVELS)
 
     assert summary.phases == [("warmup", 0, 1000), ("dual", 1000, 5000)]
     damage, rom = summary.faults
@@ -141,10 +146,10 @@ def test_analysis_prefers_the_evaluation_episodes(tmp_path: Path) -> None:
         if i == 50:
             records.append(("/fault_events", t0 + i + 0.5, _fault("actuator_damage", t0 + i + 0.5)))
     bag = write_bag(tmp_path / "bag", StoragePlugin.MCAP, records)
-    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=5, tolerance=0.1, final_episodes=10,
+    png, report, summary = cli.analyze(bag, tmp_path / "report", window=5, tolerance=0.1, final_episodes=10,
                                             reference_levels=LEVELS)
 
-    run = analysis.read_bag(bag)
+    run = read_bag(bag)
     assert (len(run.training_episodes), len(run.evaluation_episodes)) == (100, 40)
     assert summary.series == "evaluation"
     assert summary.phases == [("warmup", 0, 1000), ("dual", 1000, 5000)]
@@ -156,9 +161,9 @@ def test_analysis_prefers_the_evaluation_episodes(tmp_path: Path) -> None:
     assert damage.steps_to_recover == 1000
     assert (summary.final_mean, summary.final_count) == (pytest.approx(-10.0), 10)
     # From the training series the fault would be invisible (-40 throughout, "recovered" at once).
-    training_only = analysis.RunLog(bag=run.bag, episodes=run.training_episodes, fault_events=run.fault_events,
+    training_only = RunLog(bag=run.bag, episodes=run.training_episodes, fault_events=run.fault_events,
                                     skipped_records=0)
-    training_summary = analysis.summarize(training_only, window=5, tolerance=0.1, final_episodes=10,
+    training_summary = summarize(training_only, window=5, tolerance=0.1, final_episodes=10,
                                           reference_levels={"actuator_damage": -40.0})
     assert training_summary.series == "training" and training_summary.final_mean == pytest.approx(-40.0)
     # (-40 is below zero torque: there the threshold is -40 - 0.1 x 40.)
@@ -172,7 +177,7 @@ def test_analysis_prefers_the_evaluation_episodes(tmp_path: Path) -> None:
     assert "Mean return of the last 10 evaluation episodes: **-10.00 ± 0.00**" in text
     assert png.read_bytes().startswith(PNG_MAGIC)
     # The evaluation series is drawn: the curve differs from the one of the training episodes alone.
-    analysis.plot(training_only, training_summary, tmp_path / "training_only.png")
+    learning_curve.plot(training_only, training_summary, tmp_path / "training_only.png")
     assert png.read_bytes() != (tmp_path / "training_only.png").read_bytes()
 
 
@@ -191,9 +196,9 @@ def test_evaluation_rounds_are_one_point_each(tmp_path: Path) -> None:
         if i == 60:
             records.append(("/fault_events", t0 + i + 0.7, _fault("actuator_damage", t0 + i + 0.7)))
     bag = write_bag(tmp_path / "bag", StoragePlugin.MCAP, records)
-    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=10, final_episodes=20,
+    png, report, summary = cli.analyze(bag, tmp_path / "report", window=10, final_episodes=20,
                                             reference_levels={"actuator_damage": -8.0})
-    rounds = analysis.evaluation_rounds(analysis.read_bag(bag).evaluation_episodes)
+    rounds = evaluation_rounds(read_bag(bag).evaluation_episodes)
     assert [r.env_steps for r in rounds] == [50 * i for i in range(30, 121, 10)]
     assert rounds[0].ret == pytest.approx(-8.0) and rounds[0].spread == pytest.approx(2 ** 0.5)
     assert (summary.unit, summary.window, summary.final_count) == ("rounds", 2, 4)
@@ -225,9 +230,9 @@ def test_restarts_and_act_only_episodes(tmp_path: Path) -> None:
         add(2000, -5.0, "dual", training=False)
     for i in range(1, 11):                 # restarted without its checkpoint: a fresh agent
         add(50 * i, -40.0, "warmup")
-    png, report, summary = analysis.analyze(write_bag(tmp_path / "bag", StoragePlugin.MCAP, records),
+    png, report, summary = cli.analyze(write_bag(tmp_path / "bag", StoragePlugin.MCAP, records),
                                             tmp_path / "report", final_episodes=20)
-    run = analysis.read_bag(tmp_path / "bag")
+    run = read_bag(tmp_path / "bag")
     steps = [e.env_steps for e in run.training_episodes]
     assert steps == sorted(steps) and steps[-1] == 3050 and len(steps) == 61
     # The second restart repeats the counter (2000 again): a training episode never does, so it is one.
@@ -254,13 +259,13 @@ def test_a_fault_before_any_episode_has_no_baseline(tmp_path: Path) -> None:
     records += [("/learning/episode", 990.0 + i, json.dumps({"episode": 0, "env_steps": 0, "return": -40.0,
                                                              "phase": "pretrain"})) for i in range(5)]
     records += [("/learning/episode", 1000.0 + i, _episode(i, -20.0, "dual")) for i in range(1, 31)]
-    run = analysis.read_bag(write_bag(tmp_path / "bag", StoragePlugin.MCAP, records))
+    run = read_bag(write_bag(tmp_path / "bag", StoragePlugin.MCAP, records))
     assert (len(run.episodes), run.pretrain_episodes) == (30, 5)
-    (fault,) = analysis.summarize(run, reference_levels={}).faults
+    (fault,) = summarize(run, reference_levels={}).faults
     assert (fault.env_steps, fault.pre_mean, fault.steps_to_recover, fault.post_count) == (0, None, None, 30)
-    assert "n/a (no reference level)" in analysis.markdown(run, analysis.summarize(run, reference_levels={}), "x.png")
+    assert "n/a (no reference level)" in markdown(run, summarize(run, reference_levels={}), "x.png")
     # Recovery under a fault needs no episode before it: only the fault's fresh-learner level.
-    (fault,) = analysis.summarize(run, reference_levels={"actuator_damage": -25.0}).faults
+    (fault,) = summarize(run, reference_levels={"actuator_damage": -25.0}).faults
     assert (fault.pre_mean, fault.threshold, fault.steps_to_recover) == (None, pytest.approx(-27.5), 500)  # -25 - 0.1 x 25
 
 
@@ -322,14 +327,14 @@ def test_a_switch_during_end_of_episode_training_is_placed_after_that_episode(tm
     # One sim instant, two floats (60.16 and 60.160000000000004): they must compare as one.
     assert switch["sim_time"] == pytest.approx(episode_59["sim_time"]) and switch["sim_time"] < episode_59["sim_time"]
 
-    png, report, summary = analysis.analyze(bag, tmp_path / "report", window=10, reference_levels=LEVELS)
+    png, report, summary = cli.analyze(bag, tmp_path / "report", window=10, reference_levels=LEVELS)
     (damage,) = summary.faults
     assert damage.env_steps == 2950
     assert damage.pre_mean == pytest.approx(-10.0)  # episode 59 ran on the intact arm: it is before the switch
     assert damage.post_first_mean == pytest.approx(-30.0)
-    assert json.loads((tmp_path / "report" / analysis.SUMMARY_JSON).read_text())["fault_step"] == 2950
+    assert json.loads((tmp_path / "report" / cli.SUMMARY_JSON).read_text())["fault_step"] == 2950
     assert "| 1 | actuator_damage | 2950 |" in report.read_text()
-    assert analysis.read_bag(bag).timeline == "sim time"
+    assert read_bag(bag).timeline == "sim time"
 
 
 def test_a_restarted_sim_keeps_one_timeline(tmp_path: Path) -> None:
@@ -346,11 +351,11 @@ def test_a_restarted_sim_keeps_one_timeline(tmp_path: Path) -> None:
         if k == 5:
             run.switch("actuator_damage", round(run.sim_time, 6), run.wall + 0.05)
     bag = write_bag(tmp_path / "bag", StoragePlugin.SQLITE3, run.records)
-    log = analysis.read_bag(bag)
+    log = read_bag(bag)
     assert [(r.env_steps, r.from_agent_steps, r.to_agent_steps) for r in log.restarts] == [(2000, 2000, 1500)]
     positions = [e.position for e in log.episodes]
     assert positions == sorted(positions)
-    (damage,) = analysis.summarize(log, reference_levels=LEVELS).faults
+    (damage,) = summarize(log, reference_levels=LEVELS).faults
     assert damage.env_steps == 2000 + 5 * 50  # the bag's env-step axis goes on from 2000 after the restart
     assert damage.pre_mean == pytest.approx(-10.0) and damage.post_first_mean == pytest.approx(-30.0)
 
@@ -363,15 +368,15 @@ def test_a_bag_of_a_resumed_policy_starts_at_its_first_episode(tmp_path: Path) -
     run.switch("actuator_damage", run.sim_time, run.wall)  # the fault was on when the bag began
     for steps in range(2850, 3901, 50):
         run.episode(steps, -20.0)
-    png, report, summary = analysis.analyze(write_bag(tmp_path / "bag", StoragePlugin.MCAP, run.records),
+    png, report, summary = cli.analyze(write_bag(tmp_path / "bag", StoragePlugin.MCAP, run.records),
                                             tmp_path / "report", reference_levels=LEVELS)
     assert summary.phases == [("dual", 2800, 3900)]
     assert "| dual | 2800 - 3900 |" in report.read_text()
     assert summary.faults[0].env_steps == 2800
-    assert json.loads((tmp_path / "report" / analysis.SUMMARY_JSON).read_text())["fault_step"] == 2800
+    assert json.loads((tmp_path / "report" / cli.SUMMARY_JSON).read_text())["fault_step"] == 2800
     # The shading is drawn from summary.phases: a plot from the old table (0 - 3900) differs.
-    log = analysis.read_bag(tmp_path / "bag")
-    analysis.plot(log, dataclasses.replace(summary, phases=[("dual", 0, 3900)]), tmp_path / "old.png")
+    log = read_bag(tmp_path / "bag")
+    learning_curve.plot(log, dataclasses.replace(summary, phases=[("dual", 0, 3900)]), tmp_path / "old.png")
     assert png.read_bytes() != (tmp_path / "old.png").read_bytes()
 
 
@@ -481,12 +486,12 @@ def test_recorder_keeps_every_message_of_live_publishers(tmp_path: Path, storage
     assert recorded == [ret for _, ret in sent]
 
     out = tmp_path / "report"
-    assert analysis.main([str(bag), "--out", str(out)]) == 0
-    report = (out / analysis.REPORT_MD).read_text()
+    assert cli.main([str(bag), "--out", str(out)]) == 0
+    report = (out / cli.REPORT_MD).read_text()
     assert "- episodes: 40, env steps: 2000" in report
     assert "| 1 | actuator_damage | 2000 | not detected |" in report  # the switch came after the last episode
     assert "all detections: change at 1000." in report  # the latched record published before the recorder matched
-    assert (out / analysis.CURVE_PNG).read_bytes().startswith(PNG_MAGIC)
+    assert (out / cli.CURVE_PNG).read_bytes().startswith(PNG_MAGIC)
 
 
 def test_recorder_stops_soon_while_publishers_go_on(tmp_path: Path) -> None:

@@ -20,8 +20,8 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from ros_helpers import node_process, ros_env, ros_node, wait_until
-from winflow_ros import analysis
-from winflow_ros.bags import bag_repair
+from winflow_ros.analysis import cli
+from winflow_ros.bags import bag_format, bag_repair
 
 pytestmark = pytest.mark.ros_graph
 
@@ -163,7 +163,7 @@ def test_reindex_recovers_every_complete_chunk_or_row(tmp_path: Path, storage: s
     if storage == "mcap":  # a kill in the middle of a flush: half a chunk where the footer was
         with storage_path.open("r+b") as stream:
             end = stream.seek(0, os.SEEK_END)
-            stream.truncate(end - len(bag_repair.MCAP_TAIL))
+            stream.truncate(end - len(bag_format.MCAP_TAIL))
             stream.write(b"\x06" + (5000).to_bytes(8, "little") + b"\x00" * 300)
     else:  # an open transaction in the journal, as a kill leaves it
         assert Path(f"{storage_path}-journal").exists()
@@ -222,12 +222,12 @@ def test_analyze_repairs_a_bag_without_metadata_into_its_output(tmp_path: Path) 
     (bag / "metadata.yaml").unlink()
     before = _digest(bag)
     out = tmp_path / "report"
-    assert analysis.main([str(bag), "--out", str(out)]) == 0
+    assert cli.main([str(bag), "--out", str(out)]) == 0
     assert _digest(bag) == before
-    report = (out / analysis.REPORT_MD).read_text()
+    report = (out / cli.REPORT_MD).read_text()
     assert "- episodes: 40, env steps: 2000" in report
     assert "recovered from an unclosed bag" in report and "recovered 40 messages" in report
-    assert json.loads((out / analysis.SUMMARY_JSON).read_text())["steps"] == 2000
+    assert json.loads((out / cli.SUMMARY_JSON).read_text())["steps"] == 2000
     assert (out / "recovered_bag" / "metadata.yaml").exists()
 
 

@@ -21,83 +21,21 @@ import sqlite3
 import struct
 import sys
 from dataclasses import dataclass, field
-from io import BytesIO, StringIO
+from io import BytesIO
 from pathlib import Path
 
-from rosbags.interfaces import Qos
 from rosbags.rosbag2.errors import ReaderError
-from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
+from rosbags.rosbag2.metadata import parse_qos
 from rosbags.rosbag2.storage_mcap import decompress
-from rosbags.typesys import Stores, get_typestore
-from ruamel.yaml import YAML
 
-from winflow_common.atomic_file import atomic_write_bytes
-
-BAG_VERSION = 9  # rosbag2 metadata version written by ROS 2 Jazzy
-METADATA = "metadata.yaml"
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x0F
-# What ends the data section of an MCAP file between two flushes: a data end record, then a footer
-# that points to no summary (readers then scan the data section), 50 bytes in all.
-MCAP_TAIL = (bytes([OP_DATA_END]) + struct.pack("<QI", 4, 0)
-             + bytes([OP_FOOTER]) + struct.pack("<QQQI", 20, 0, 0, 0) + MCAP_MAGIC)
-FOOTER_SIZE = 37  # op, length, summary start, summary offset start, crc, magic
-STORAGE_SUFFIXES = {".mcap": "mcap", ".db3": "sqlite3"}
+from winflow_ros.bags.bag_format import (
+    FOOTER_SIZE, MCAP_MAGIC, MCAP_TAIL, METADATA, OP_CHANNEL, OP_CHUNK, OP_DATA_END, OP_FOOTER, OP_HEADER, OP_MESSAGE,
+    OP_SCHEMA, STORAGE_SUFFIXES, TopicCount, type_hash, write_metadata,
+)
 
 
 class RepairError(Exception):
     """The bag cannot be recovered; the message says why (nothing was changed)."""
-
-
-@dataclass
-class TopicCount:
-    """One topic of a bag and the messages it has (a metadata.yaml topics_with_message_count entry)."""
-
-    name: str
-    msgtype: str
-    serialization_format: str = "cdr"
-    offered_qos_profiles: list[Qos] = field(default_factory=list)
-    type_description_hash: str = ""
-    message_count: int = 0
-
-
-def metadata_text(storage_id: str, file_name: str, topics: list[TopicCount], start_ns: int | None,
-                  end_ns: int | None) -> str:
-    """metadata.yaml of a one-file bag, as rosbags' writer (and rosbag2 Jazzy) writes it."""
-    count = sum(t.message_count for t in topics)
-    start = start_ns if count and start_ns is not None else 0
-    duration = max(0, (end_ns or 0) - start) if count else 0
-    information = {
-        "version": BAG_VERSION,
-        "storage_identifier": storage_id,
-        "relative_file_paths": [file_name],
-        "duration": {"nanoseconds": duration},
-        "starting_time": {"nanoseconds_since_epoch": start},
-        "message_count": count,
-        "topics_with_message_count": [
-            {"topic_metadata": {"name": t.name, "type": t.msgtype, "serialization_format": t.serialization_format,
-                                "offered_qos_profiles": dump_qos_v9(t.offered_qos_profiles),
-                                "type_description_hash": t.type_description_hash},
-             "message_count": t.message_count}
-            for t in topics],
-        "compression_format": "",
-        "compression_mode": "",
-        "files": [{"path": file_name, "starting_time": {"nanoseconds_since_epoch": start},
-                   "duration": {"nanoseconds": duration}, "message_count": count}],
-        "custom_data": None,
-        "ros_distro": "rosbags",
-    }
-    yaml = YAML(typ="safe")
-    yaml.default_flow_style = False
-    stream = StringIO()
-    yaml.dump({"rosbag2_bagfile_information": information}, stream)
-    return stream.getvalue()
-
-
-def write_metadata(bag: Path, storage_id: str, file_name: str, topics: list[TopicCount], start_ns: int | None,
-                   end_ns: int | None) -> None:
-    """Replace bag/metadata.yaml atomically: a kill leaves the old one or the new one, never half of one."""
-    atomic_write_bytes(bag / METADATA, metadata_text(storage_id, file_name, topics, start_ns, end_ns).encode())
 
 
 @dataclass(frozen=True)
@@ -208,7 +146,7 @@ class _McapScan:
             if channel_id not in self.channels:
                 self.channels[channel_id] = TopicCount(
                     topic, msgtype, encoding, parse_qos(values.get("offered_qos_profiles", "")),
-                    values.get("topic_type_hash", "") or _type_hash(msgtype))
+                    values.get("topic_type_hash", "") or type_hash(msgtype))
         elif op == OP_MESSAGE:
             channel_id, _sequence, log_time = struct.unpack("<HIQ", _exact(record, 14))
             channel = self.channels.get(channel_id)
@@ -217,12 +155,6 @@ class _McapScan:
             channel.message_count += 1
             self.start_ns = log_time if self.start_ns is None else min(self.start_ns, log_time)
             self.end_ns = log_time if self.end_ns is None else max(self.end_ns, log_time)
-
-
-def _type_hash(msgtype: str) -> str:
-    """RIHS01 hash of a type the Jazzy typestore knows ('' for others): rosbag2 metadata lists it."""
-    store = get_typestore(Stores.ROS2_JAZZY)
-    return store.hash_rihs01(msgtype) if msgtype in store.fielddefs else ""
 
 
 def _records(stream, end: int):
@@ -355,7 +287,7 @@ def _repair_sqlite3(path: Path, bag: Path, out: Path | None) -> Recovery:
             for topic_id, name, msgtype, serialization, qos, digest in connection.execute(
                     f"SELECT id, name, type, serialization_format, {qos_column}, {hash_column} FROM topics ORDER BY id"):
                 topics.append(TopicCount(name, msgtype, serialization, parse_qos(qos or ""),
-                                         digest or _type_hash(msgtype), counts.get(topic_id, (0,))[0]))
+                                         digest or type_hash(msgtype), counts.get(topic_id, (0,))[0]))
             firsts = [first for _, first, _ in counts.values()]
             lasts = [last for _, _, last in counts.values()]
         finally:

@@ -37,7 +37,7 @@ from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 from rosbags.typesys.store import Typestore
 
-from winflow_ros.bags.bag_repair import BAG_VERSION, MCAP_TAIL, TopicCount, write_metadata
+from winflow_ros.bags.bag_format import BAG_VERSION, MCAP_TAIL, TopicCount, write_metadata
 
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}

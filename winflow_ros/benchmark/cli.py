@@ -18,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from winflow_ros.benchmark import metrics
+from winflow_ros.analysis import metrics
 from winflow_ros.benchmark.report import ReportError, write_report
 from winflow_ros.benchmark.results import ResultStore
 from winflow_ros.benchmark.spec import (

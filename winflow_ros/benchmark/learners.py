@@ -26,7 +26,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from winflow_ros.env import task
-from winflow_ros.analysis import SAMPLED_EPISODES
+from winflow_ros.analysis.metrics import SAMPLED_EPISODES
 from winflow_ros.benchmark.results import atomic_write_text, commit_file
 from winflow_ros.benchmark.spec import FLOWNET_METHODS, Phase, RunSpec, derived_seed
 from winflow_ros.flownets import CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig, trainer
@@ -34,7 +34,7 @@ from winflow_ros.env.gym_env import ReacherFaultEnv
 
 SB3_ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO, "ddpg": DDPG}
 # on_episode(env_steps after the episode, its return, the learner's loss and rate values): a training
-# episode's end, for the run's TensorBoard log (benchmark.tensorboard).
+# episode's end, for the run's TensorBoard log (control.telemetry.RunBoard).
 EpisodeHook = Callable[[int, float, dict[str, float | None]], None]
 
 

@@ -6,7 +6,7 @@ Layout under the output folder:
     runs/<run_id>.json         summary: spec, metrics, timing; written last, so its presence marks
                                a completed run
     checkpoints/<run_id>/      resume state of a run in progress (removed when the run completes)
-    tensorboard/<run_id>/      TensorBoard scalars of the run (with --tensorboard; benchmark.tensorboard)
+    tensorboard/<run_id>/      TensorBoard scalars of the run (with --tensorboard; control.telemetry.RunBoard)
     report/                    tables and plots (benchmark report)
 
 A run counts as complete only if its JSON parses, has this schema, names the same spec as asked
@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from winflow_common.atomic_file import atomic_write_bytes, fsync_dir
-from winflow_ros.benchmark import metrics
+from winflow_ros.analysis import metrics
 
 RUN_SCHEMA = "winflow_ros.benchmark.run/1"
 EVAL_COLUMNS = (

@@ -29,11 +29,11 @@ import numpy as np
 import stable_baselines3
 import torch
 
-from winflow_ros.benchmark import metrics
+from winflow_ros.analysis import metrics
 from winflow_ros.benchmark.learners import Learner, learner_class
 from winflow_ros.benchmark.results import atomic_write_text
 from winflow_ros.benchmark.spec import Phase, RunSpec
-from winflow_ros.benchmark.tensorboard import RunBoard
+from winflow_ros.control.telemetry import RunBoard
 from winflow_ros.flownets import CheckpointError, trainer
 from winflow_ros.env.gym_env import make_env
 
@@ -326,7 +326,7 @@ def execute_run(
 
     The result holds the spec, the evaluation records, the method's hyperparameters and timing;
     the sweep adds the metrics and writes the files. Progress lines go to `progress` (default: stdout).
-    With tensorboard_dir, the run's scalars are written there as it goes (benchmark.tensorboard).
+    With tensorboard_dir, the run's scalars are written there as it goes (control.telemetry.RunBoard).
     """
     (result,) = execute_chain([spec_dict], [checkpoint_dir], checkpoint_interval_s, progress, [tensorboard_dir])
     return result

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from winflow_ros.benchmark import metrics
+from winflow_ros.analysis import metrics
 from winflow_ros.benchmark.results import ResultStore, build_summary
 from winflow_ros.benchmark.runs import execute_chain
 from winflow_ros.benchmark.spec import RunSpec

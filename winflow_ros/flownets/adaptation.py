@@ -29,9 +29,10 @@ from typing import Any
 
 import torch
 
+from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.detector import ChangeDetector, Detection, DetectorSettings
-from winflow_ros.flownets.losses import retrieval_loss
-from winflow_ros.flownets.networks import RetrievalNetwork
+from winflow_ros.flownets.losses.retrieval import retrieval_loss
+from winflow_ros.flownets.networks import RetrievalNetwork, matmul_precision
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,12 @@ def detector_settings(config: Any) -> DetectorSettings:
 
 
 class FaultMonitor:
-    """Change and revert tests on G's error, the detections so far, and the reaction's window."""
+    """Change and revert tests on G's error, the detections so far, and the reaction's window.
+
+    The agent calls three things, once per dual-phase episode: test_episode (before G trains on
+    the episode), plan (how the updates after it sample and step) and sampling_scale (its training
+    actions' log-flow scale); the detection and every reaction to it live here.
+    """
 
     def __init__(self, settings: DetectorSettings) -> None:
         self.change = ChangeDetector(settings, "up")
@@ -69,6 +75,16 @@ class FaultMonitor:
         """G's mean squared parent error on these transitions (no gradient)."""
         with torch.no_grad():
             return float(retrieval_loss(retrieval, obs, action, next_obs))
+
+    def test_episode(self, retrieval: RetrievalNetwork, buffer: EpisodeReplayBuffer, episode_length: int,
+                     env_step: int, config: Any, precision: str) -> dict[str, Any] | None:
+        """Test the episode just closed in buffer (not yet trained on); the detection record when a test fires."""
+        obs, action, next_obs = buffer.last_transitions(episode_length)
+        with matmul_precision(precision):
+            return self.observe_episode(
+                retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs),
+                env_step, config.adapt_steps if config.reaction else 0,
+            )
 
     def observe_episode(
         self, retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
@@ -109,6 +125,13 @@ class FaultMonitor:
 
     def reacting(self, env_steps: int) -> bool:
         return self.reacting_from is not None and env_steps < self.reacting_until
+
+    def sampling_scale(self, config: Any, scale: float, env_steps: int) -> float:
+        """The log-flow scale of training actions: scale, divided by adapt_sampling_temperature while
+        reacting to a detected change (wider sampling while F's values are stale)."""
+        if config.reaction and self.reacting(env_steps):
+            return scale / config.adapt_sampling_temperature
+        return scale
 
     def plan(self, config: Any, env_steps: int, buffer_size: int) -> BatchPlan:
         """The sampling and update settings for the updates at env_steps."""

@@ -8,19 +8,32 @@ stored as tensors plus their dtype and come back as numpy arrays.
 Files are written atomically: a temp file in the same directory, flushed and fsynced, then
 os.replace onto the target (and the directory fsynced), so a crash leaves the old file or the new
 one, never a half-written one.
+
+Checkpointable, the agent's base class, owns what a checkpoint of the agent holds and how it is
+restored (as stable-baselines3's BaseAlgorithm owns save/load); each part of the agent gives its
+own state_dict.
 """
 from __future__ import annotations
 
 import hashlib
 import io
+import random
 import struct
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Self
 
 import numpy as np
 import torch
 
 from winflow_common.atomic_file import atomic_write_bytes
+from winflow_ros.flownets.config import WINFlowNetsConfig
+
+if TYPE_CHECKING:
+    from winflow_ros.flownets.adaptation import FaultMonitor
+    from winflow_ros.flownets.buffer import EpisodeReplayBuffer
+    from winflow_ros.flownets.flow_update import FlowUpdate
+    from winflow_ros.flownets.phases import PhaseSchedule
+    from winflow_ros.flownets.retrieval_update import RetrievalUpdate
 
 MAGIC = b"WINFLOWNETS-CKPT"
 FORMAT_VERSION = 1
@@ -92,3 +105,107 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     if not isinstance(state, dict):
         raise CheckpointError(f"{path}: checkpoint payload is a {type(state).__name__}, expected a dict")
     return _decode(state)
+
+
+class Checkpointable:
+    """save/load of a WINFlowNetsAgent: networks, optimisers, buffer(s), phase, counters, RNG state, fault monitor."""
+
+    config: WINFlowNetsConfig
+    state_dim: int
+    action_dim: int
+    flow_update: FlowUpdate
+    retrieval_update: RetrievalUpdate
+    flow_buffer: EpisodeReplayBuffer
+    retrieval_buffer: EpisodeReplayBuffer
+    phases: PhaseSchedule
+    monitor: FaultMonitor
+    env_steps: int
+    episodes: int
+    pretrain_env_steps: int
+    _training: bool
+    _episode_ended: bool
+    _actors_made: int
+    _act_rng: torch.Generator
+    _eval_rng: torch.Generator
+    _replay_rng: np.random.Generator
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything to resume exactly, as plain tensors, arrays, numbers and strings."""
+        buffers = {"flow": self.flow_buffer.state_dict()}
+        if self.retrieval_buffer is not self.flow_buffer:
+            buffers["retrieval"] = self.retrieval_buffer.state_dict()
+        flow, retrieval = self.flow_update.state_dict(), self.retrieval_update.state_dict()
+        return {
+            "config": self.config.to_dict(),
+            "state_dim": self.state_dim,
+            "action_dim": self.action_dim,
+            "flow": flow["flow"],
+            "target_flow": flow["target_flow"],
+            "retrieval": retrieval["retrieval"],
+            "flow_optimizer": flow["flow_optimizer"],
+            "retrieval_optimizer": retrieval["retrieval_optimizer"],
+            "buffers": buffers,
+            "phase": self.phases.phase,
+            "retrieval_frozen": retrieval["retrieval_frozen"],
+            "training": self._training,
+            "episode_ended": self._episode_ended,
+            "monitor": self.monitor.state_dict(),
+            "counters": {
+                "env_steps": self.env_steps, "episodes": self.episodes, "pretrain_env_steps": self.pretrain_env_steps,
+                "flow_updates": self.flow_update.updates, "retrieval_updates": self.retrieval_update.updates,
+                "actors_made": self._actors_made,
+            },
+            "rng": {
+                "act": self._act_rng.get_state(),
+                "eval": self._eval_rng.get_state(),
+                "replay": self._replay_rng.bit_generator.state,
+                "torch_global": torch.get_rng_state(),
+                "numpy_global": np.random.get_state(),
+                "python_global": random.getstate(),
+            },
+        }
+
+    def save(self, path: str | Path) -> None:
+        """Write a checkpoint atomically (temp file in the same directory, fsync, os.replace)."""
+        write_checkpoint(path, self.state_dict())
+
+    @classmethod
+    def load(cls, path: str | Path) -> Self:
+        """The agent saved at path, resuming exactly where it stopped (the process's global RNGs too).
+
+        A missing, truncated, corrupt or foreign file raises CheckpointError and changes nothing.
+        """
+        state = read_checkpoint(path)
+        try:
+            agent = cls(WINFlowNetsConfig.from_dict(state["config"]), int(state["state_dim"]), int(state["action_dim"]))
+            agent._load_state(state)
+            rng = state["rng"]
+            global_states = (rng["torch_global"], rng["numpy_global"], rng["python_global"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise CheckpointError(f"{path}: checkpoint content does not fit a WINFlowNets agent: {error!r}") from None
+        torch.set_rng_state(global_states[0])
+        np.random.set_state(global_states[1])
+        random.setstate(global_states[2])
+        return agent
+
+    def _load_state(self, state: dict[str, Any]) -> None:
+        self.phases.load(state["phase"])
+        self.flow_update.load_state_dict(state)
+        self.retrieval_update.load_state_dict(state)
+        self.flow_buffer.load_state_dict(state["buffers"]["flow"])
+        if self.retrieval_buffer is not self.flow_buffer:
+            self.retrieval_buffer.load_state_dict(state["buffers"]["retrieval"])
+        self._training = bool(state["training"])
+        self._episode_ended = bool(state["episode_ended"])
+        self.monitor.load_state_dict(state["monitor"], self.retrieval_update.retrieval)
+        counters = state["counters"]
+        self.env_steps = int(counters["env_steps"])
+        self.episodes = int(counters["episodes"])
+        self.pretrain_env_steps = int(counters["pretrain_env_steps"])
+        self.flow_update.updates = int(counters["flow_updates"])
+        self.retrieval_update.updates = int(counters["retrieval_updates"])
+        self._actors_made = int(counters["actors_made"])
+        rng = state["rng"]
+        self._act_rng.set_state(rng["act"])
+        self._eval_rng.set_state(rng["eval"])
+        self._replay_rng.bit_generator.state = rng["replay"]

@@ -1,21 +1,25 @@
 """WINFlowNetsConfig: every hyperparameter of the learning core in one validated, immutable dataclass.
 
-The policy node's ROS parameters and config/winflownets.yaml carry exactly these fields, so one
-check (here) guards all three entry points: a bad value raises ValueError naming the field and the
-allowed range, and nothing is built from it.
+The one source of every learning default: each field holds its default, what it accepts, its
+section, one line of help and whether it is a probe/ablation (`probe`) or the method's. From it
+come config/winflownets.yaml (defaults_yaml(), written by `python -m winflow_ros.nodes.policy_params`
+with config/policy.yaml, tested equal) and the policy node's parameter declarations
+(nodes/policy_params.py), so one check (here) guards every entry point: a bad value raises
+ValueError naming the field and the allowed range, and nothing is built from it.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from winflow_ros.flownets.losses import FLOW_LOSSES, FLOW_REWARDS
 from winflow_ros.flownets.networks import MATMUL_PRECISIONS
+from winflow_ros.flownets.phases import VARIANTS
 
 # Fields the agent reads at every update or action, so a running agent may take a new value
 # (WINFlowNetsAgent.config = ...). The others shape networks, optimisers, buffers, seeds or phases.
@@ -30,25 +34,6 @@ RUNTIME_FIELDS = frozenset({
 })
 
 
-@dataclass(frozen=True)
-class Variant:
-    """What sets a variant apart (docs/learning.md, "Variants"); the agent reads nothing else of its name."""
-
-    first_phase: str  # "warmup" (uniform actions, G alone), "dual" (F and G from the first step) or "pretrain"
-    separate_retrieval_buffer: bool  # G trains from a buffer of its own, not F's
-    warmup_feeds_retrieval_only: bool  # warm-up transitions go to G's buffer (and the dual ones to F's)
-    description: str
-
-
-VARIANT_TABLE: dict[str, Variant] = {
-    "winflownets": Variant("warmup", False, False, "warm-up, then F and G train together from one shared buffer"),
-    "cflownets": Variant("pretrain", True, False,
-                         "G pretrained on a data set of its own, then frozen; F trains from its own buffer"),
-    "winflownets_v1": Variant("dual", False, False, "no warm-up: F and G train together from the first step"),
-    "winflownets_v2": Variant("warmup", True, True, "G trains on the warm-up buffer only, F on the dual-phase one"),
-}
-VARIANTS = tuple(VARIANT_TABLE)
-FLOW_REWARDS = ("exp_return", "sparse_terminal", "exp_dense")
 FLOW_BATCHES = ("transitions", "episodes")
 INFLOW_EDGES = ("retrieved", "observed", "per_edge")
 
@@ -97,85 +82,144 @@ class _Rule:
         return value
 
 
-def _field(default: Any, rule: _Rule) -> Any:
-    return dataclasses.field(default=default, metadata={"rule": rule})
+# The sections of config/winflownets.yaml, in its order; every field names its own.
+_METHOD_SEED = "method and seed"
+_FLOW_REWARD = "flow reward R > 0 from the dense Reacher reward r"
+_SAMPLING = "sampling"
+_NETWORKS = "networks (ReLU MLPs)"
+_OPTIMISATION = "optimisation (Adam)"
+_DATA = "data and phases"
+_FAULTS = 'fault detection on G\'s error (CUSUM) and the reaction to a detection (docs/learning.md, "Adapting to faults")'
+SECTIONS = (_METHOD_SEED, _FLOW_REWARD, _SAMPLING, _NETWORKS, _OPTIMISATION, _DATA, _FAULTS)
 
 
-def _int(default: int, low: int, high: int | None = None) -> Any:
-    return _field(default, _Rule(int, low, high))
+def _field(default: Any, rule: _Rule, *, section: str, help: str, probe: bool = False) -> Any:  # noqa: A002
+    """A config field: its default, what it accepts, its YAML section, one line of help, and whether it is a probe.
+
+    probe=True marks a probe or ablation (docs/learning.md says what each measured): its default
+    leaves the method as it is; config/winflownets.yaml lists these apart from the method's fields.
+    """
+    return dataclasses.field(default=default, metadata={"rule": rule, "section": section, "help": help, "probe": probe})
 
 
-def _positive(default: float, high: float | None = None) -> Any:
-    return _field(default, _Rule(float, 0.0, high, low_open=True))
+def _int(default: int, low: int, high: int | None = None, **meta: Any) -> Any:
+    return _field(default, _Rule(int, low, high), **meta)
+
+
+def _positive(default: float, high: float | None = None, **meta: Any) -> Any:
+    return _field(default, _Rule(float, 0.0, high, low_open=True), **meta)
 
 
 @dataclasses.dataclass(frozen=True)
 class WINFlowNetsConfig:
     """Hyperparameters of WINFlowNets and its variants; see docs/learning.md for what each one does and why."""
 
-    # Which method and which seed.
-    variant: str = _field("winflownets", _Rule(str, choices=VARIANTS))
-    seed: int = _int(0, 0, 2**31 - 1)
+    variant: str = _field("winflownets", _Rule(str, choices=VARIANTS), section=_METHOD_SEED,
+        help="winflownets | cflownets | winflownets_v1 | winflownets_v2")
+    seed: int = _int(0, 0, 2**31 - 1, section=_METHOD_SEED,
+        help="seeds network initialisation, action sampling and replay sampling")
 
-    # Flow reward R > 0 from the dense Reacher reward.
-    flow_reward: str = _field("exp_return", _Rule(str, choices=FLOW_REWARDS))
-    flow_beta: float = _positive(100.0)           # exp_return: R(tau) = exp(flow_beta * discounted return)
-    discount: float = _positive(0.99, 1.0)       # exp_return: gamma of the discounted return
-    target_update_rate: float = _positive(0.005, 1.0)  # exp_return: Polyak rate of F's outflow-side copy
-    control_cost: float = _field(1.0, _Rule(float, 0.0))  # exp_return: r = -distance - control_cost |a|^2
-    inflow_edges: str = _field("retrieved", _Rule(str, choices=INFLOW_EDGES))  # exp_return: the inflow's parents
-    reward_temperature: float = _positive(0.1)   # exp_dense: R = exp(r / reward_temperature)
-    sparse_reward_min: float = _positive(0.01, 1.0)  # sparse_terminal: R = max(1 - distance, sparse_reward_min)
-    flow_reward_scale: float = _positive(1.0)    # lambda = flow_reward_scale * (flow_actions + 1)
-    flow_eps: float = _positive(1.0)             # epsilon inside both logs of the flow-matching loss
+    flow_reward: str = _field("exp_return", _Rule(str, choices=FLOW_REWARDS), section=_FLOW_REWARD,
+        help="exp_return: R(tau) = exp(flow_beta * discounted return) | exp_dense | sparse_terminal")
+    flow_beta: float = _positive(100.0, section=_FLOW_REWARD,
+        help="exp_return: inverse temperature; log F = flow_beta * F's output (reward units)")
+    discount: float = _positive(0.99, 1.0, section=_FLOW_REWARD,
+        help="exp_return: gamma; < 1 bootstraps through the 50-step time limit")
+    target_update_rate: float = _positive(0.005, 1.0, section=_FLOW_REWARD,
+        help="exp_return: Polyak rate of the copy of F that gives the outflow")
+    control_cost: float = _field(1.0, _Rule(float, 0.0), section=_FLOW_REWARD,
+        help="exp_return: edge reward of a retrieved parent, -distance - control_cost |u|^2")
+    inflow_edges: str = _field("retrieved", _Rule(str, choices=INFLOW_EDGES), section=_FLOW_REWARD, probe=True,
+        help="exp_return: observed edge + G's K parents in one inflow | observed (no G) | per_edge")
+    reward_temperature: float = _positive(0.1, section=_FLOW_REWARD,
+        help="exp_dense: R = exp(r / reward_temperature) per step (additive flows)")
+    sparse_reward_min: float = _positive(0.01, 1.0, section=_FLOW_REWARD,
+        help="sparse_terminal: R = max(1 - final distance, sparse_reward_min)")
+    flow_reward_scale: float = _positive(1.0, section=_FLOW_REWARD,
+        help="exp_dense, sparse_terminal: lambda = flow_reward_scale * (flow_actions + 1)")
+    flow_eps: float = _positive(1.0, section=_FLOW_REWARD,
+        help="exp_dense, sparse_terminal: epsilon in log(eps + ...) of inflow and outflow")
 
-    # Sampling.
-    candidate_actions: int = _int(1000, 1, 1_000_000)   # M: candidates per action selection
-    flow_actions: int = _int(4, 1, 100_000)            # K: uniform actions per state in the loss (exp_return: parents)
-    outflow_actions: int = _int(32, 1, 100_000)          # exp_return: uniform child actions of the outflow
-    outflow_local_actions: int = _int(0, 0, 100_000)    # exp_return: child actions near a_{t+1} (importance sampled)
-    outflow_local_width: float = _positive(0.2, 2.0)    # exp_return: half-width of the local boxes (local, refine)
-    outflow_refine_actions: int = _int(0, 0, 100_000)   # exp_return: child actions near the best child found
+    candidate_actions: int = _int(1000, 1, 1_000_000, section=_SAMPLING,
+        help="M: uniform candidates per action selection")
+    flow_actions: int = _int(4, 1, 100_000, section=_SAMPLING,
+        help="K: uniform actions per state in the flow-matching loss (exp_return: G parents)")
+    outflow_actions: int = _int(32, 1, 100_000, section=_SAMPLING,
+        help="exp_return: uniform child actions per state in the outflow")
+    outflow_local_actions: int = _int(0, 0, 100_000, section=_SAMPLING, probe=True,
+        help="exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)")
+    outflow_local_width: float = _positive(0.2, 2.0, section=_SAMPLING, probe=True,
+        help="exp_return: half-width of the box around a_{t+1} they are drawn in")
+    outflow_refine_actions: int = _int(0, 0, 100_000, section=_SAMPLING, probe=True,
+        help="exp_return: child actions in the box around the best child found (a local search for the max)")
 
-    # Networks (ReLU MLPs).
-    flow_hidden: int = _int(128, 1, 65_536)
-    flow_layers: int = _int(2, 1, 16)
-    flow_heads: int = _int(1, 1, 16)                # exp_return: F as an ensemble whose minimum is the flow (1: one F)
-    flow_layer_norm: bool = _field(False, _Rule(bool))  # LayerNorm before every ReLU of F
-    retrieval_hidden: int = _int(128, 1, 65_536)
-    retrieval_layers: int = _int(3, 1, 16)
-    matmul_precision: str = _field("auto", _Rule(str, choices=MATMUL_PRECISIONS))  # networks.matmul_precision
+    flow_hidden: int = _int(128, 1, 65_536, section=_NETWORKS,
+        help="units per hidden layer of F")
+    flow_layers: int = _int(2, 1, 16, section=_NETWORKS,
+        help="hidden layers of F")
+    flow_heads: int = _int(1, 1, 16, section=_NETWORKS, probe=True,
+        help="exp_return: members of F; the flow is their minimum (2: clipped double estimates)")
+    flow_layer_norm: bool = _field(False, _Rule(bool), section=_NETWORKS, probe=True,
+        help="LayerNorm before every ReLU of F")
+    retrieval_hidden: int = _int(128, 1, 65_536, section=_NETWORKS,
+        help="units per hidden layer of G")
+    retrieval_layers: int = _int(3, 1, 16, section=_NETWORKS,
+        help="hidden layers of G")
+    matmul_precision: str = _field("auto", _Rule(str, choices=MATMUL_PRECISIONS), section=_NETWORKS,
+        help="float32 matrix products: auto (bf16 where the CPU has native bf16, else ieee) | bf16 | ieee")
 
-    # Optimisation (Adam).
-    flow_lr: float = _positive(1e-3, 1.0)
-    retrieval_lr: float = _positive(3e-4, 1.0)
-    retrieval_lr_start: float = _positive(3e-5, 1.0)    # first warm-up learning rate of G, ramped to retrieval_lr
-    flow_batch: str = _field("transitions", _Rule(str, choices=FLOW_BATCHES))  # what a flow update samples
-    flow_batch_size: int = _int(256, 1, 1_000_000)    # transitions per flow update (flow_batch: transitions)
-    flow_batch_episodes: int = _int(4, 1, 100_000)     # trajectories per flow update (flow_batch: episodes)
-    flow_updates_per_episode: int = _int(50, 0, 10_000)
-    flow_nstep: int = _int(1, 1, 50)                  # exp_return, transitions: n-step outflow over the stored episode
-    retrieval_batch_size: int = _int(256, 1, 1_000_000)
-    retrieval_updates_per_episode: int = _int(10, 0, 10_000)
+    flow_lr: float = _positive(1e-3, 1.0, section=_OPTIMISATION,
+        help="Adam learning rate of F")
+    retrieval_lr: float = _positive(3e-4, 1.0, section=_OPTIMISATION,
+        help="Adam learning rate of G after the warm-up ramp")
+    retrieval_lr_start: float = _positive(3e-5, 1.0, section=_OPTIMISATION,
+        help="G's warm-up learning rate ramps linearly from here to retrieval_lr")
+    flow_batch: str = _field("transitions", _Rule(str, choices=FLOW_BATCHES), section=_OPTIMISATION,
+        help="transitions (uniform single steps) | episodes (whole trajectories, CFlowNets)")
+    flow_batch_size: int = _int(256, 1, 1_000_000, section=_OPTIMISATION,
+        help="transitions per flow update (flow_batch: transitions)")
+    flow_batch_episodes: int = _int(4, 1, 100_000, section=_OPTIMISATION,
+        help="trajectories per flow update (flow_batch: episodes)")
+    flow_updates_per_episode: int = _int(50, 0, 10_000, section=_OPTIMISATION,
+        help="F updates after each dual-phase episode")
+    flow_nstep: int = _int(1, 1, 50, section=_OPTIMISATION, probe=True,
+        help="exp_return: outflow of s' from n - 1 stored steps of its episode, then F's soft value")
+    retrieval_batch_size: int = _int(256, 1, 1_000_000, section=_OPTIMISATION,
+        help="transitions per G update")
+    retrieval_updates_per_episode: int = _int(10, 0, 10_000, section=_OPTIMISATION,
+        help="G updates after each training episode")
 
-    # Data and phases.
-    buffer_capacity: int = _int(1_000_000, 1, 100_000_000)  # transitions per replay buffer
-    warmup_steps: int = _int(2_000, 0)                     # winflownets, winflownets_v2
-    pretrain_steps: int = _int(10_000, 1)                   # cflownets: uniform transitions for G's data set
-    pretrain_updates: int = _int(2_000, 0)                  # cflownets: G updates before freezing it
+    buffer_capacity: int = _int(1_000_000, 1, 100_000_000, section=_DATA,
+        help="transitions per replay buffer")
+    warmup_steps: int = _int(2_000, 0, section=_DATA,
+        help="winflownets, winflownets_v2")
+    pretrain_steps: int = _int(10_000, 1, section=_DATA,
+        help="cflownets: uniform-action transitions for G's own data set")
+    pretrain_updates: int = _int(2_000, 0, section=_DATA,
+        help="cflownets: G updates before it is frozen")
 
-    # Fault detection and the reaction to it (adaptation.py; docs/learning.md, "Adapting to faults").
-    detector_threshold: float = _positive(8.0)     # CUSUM threshold h, in spreads of log G error
-    detector_drift: float = _positive(1.0)         # CUSUM drift k, in spreads (must stay below 3, the z clip)
-    reaction: bool = _field(True, _Rule(bool))     # react to a detection (False: detect only)
-    adapt_steps: int = _int(5_000, 0, 10_000_000)  # env steps of reaction after a detection (0: none)
-    adapt_recent_fraction: float = _field(0.5, _Rule(float, 0.0, 1.0))  # batch share from since the change
-    adapt_target_rate: float = _positive(0.005, 1.0)  # Polyak rate of F's outflow copy while reacting
-    adapt_retrieval_updates: int = _int(50, 0, 10_000)  # G updates per episode while reacting
-    adapt_retrieval_recent_fraction: float = _field(1.0, _Rule(float, 0.0, 1.0))  # G's batch share from since the change
-    adapt_replace_stale_edges: bool = _field(False, _Rule(bool))  # stale steps: G's parents, not the observed edge
-    adapt_sampling_temperature: float = _field(1.0, _Rule(float, 1.0, 100.0))  # training actions' softmax temperature while reacting
-    adapt_flow_updates_per_episode: int = _int(50, 0, 10_000)  # F updates per episode while reacting
+    detector_threshold: float = _positive(8.0, section=_FAULTS,
+        help="CUSUM threshold, in spreads of the log G error of a fresh episode")
+    detector_drift: float = _positive(1.0, section=_FAULTS,
+        help="CUSUM drift per episode, in spreads (below 3)")
+    reaction: bool = _field(True, _Rule(bool), section=_FAULTS,
+        help="react to a detection (false: detect only)")
+    adapt_steps: int = _int(5_000, 0, 10_000_000, section=_FAULTS,
+        help="env steps of reaction after a detection (0: none)")
+    adapt_recent_fraction: float = _field(0.5, _Rule(float, 0.0, 1.0), section=_FAULTS,
+        help="share of each F and G batch drawn from the transitions since the change")
+    adapt_target_rate: float = _positive(0.005, 1.0, section=_FAULTS,
+        help="Polyak rate of F's outflow copy while reacting")
+    adapt_retrieval_updates: int = _int(50, 0, 10_000, section=_FAULTS,
+        help="G updates per episode while reacting (a short G warm-up on the new arm)")
+    adapt_retrieval_recent_fraction: float = _field(1.0, _Rule(float, 0.0, 1.0), section=_FAULTS,
+        help="share of each G batch drawn from the transitions since the change")
+    adapt_replace_stale_edges: bool = _field(False, _Rule(bool), section=_FAULTS, probe=True,
+        help="steps from before the change: G's retrieved parents instead of the observed edge")
+    adapt_sampling_temperature: float = _field(1.0, _Rule(float, 1.0, 100.0), section=_FAULTS, probe=True,
+        help="training actions drawn from softmax(beta F / this) while reacting (1: as always)")
+    adapt_flow_updates_per_episode: int = _int(50, 0, 10_000, section=_FAULTS,
+        help="F updates per episode while reacting")
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
@@ -183,7 +227,7 @@ class WINFlowNetsConfig:
             object.__setattr__(self, field.name, rule.check(field.name, getattr(self, field.name)))
         if self.detector_drift >= 3.0:
             raise ValueError(f"detector_drift must be below 3 (the CUSUM's z clip), got {self.detector_drift:g}")
-        if self.flow_reward != "exp_return" and (self.flow_heads > 1 or self.flow_nstep > 1):
+        if not FLOW_LOSSES[self.flow_reward].soft and (self.flow_heads > 1 or self.flow_nstep > 1):
             raise ValueError("flow_heads > 1 and flow_nstep > 1 need flow_reward 'exp_return' (the soft flow-matching loss)")
         if self.outflow_refine_actions and self.outflow_local_actions:
             raise ValueError("outflow_refine_actions and outflow_local_actions exclude each other (two estimates of the soft value)")
@@ -198,6 +242,21 @@ class WINFlowNetsConfig:
     def field_rules(cls) -> dict[str, str]:
         """Field name -> the allowed values in words (for ROS parameter descriptors and docs)."""
         return {field.name: field.metadata["rule"].describe() for field in dataclasses.fields(cls)}
+
+    @classmethod
+    def method_fields(cls) -> tuple[str, ...]:
+        """The method's fields, in declaration order (the others are probes and ablations)."""
+        return tuple(field.name for field in dataclasses.fields(cls) if not field.metadata["probe"])
+
+    @classmethod
+    def probe_fields(cls) -> tuple[str, ...]:
+        """The probe and ablation fields: their defaults leave the method as it is."""
+        return tuple(field.name for field in dataclasses.fields(cls) if field.metadata["probe"])
+
+    @classmethod
+    def field_help(cls) -> dict[str, str]:
+        """Field name -> its line of help (YAML comments, ROS parameter descriptions)."""
+        return {field.name: field.metadata["help"] for field in dataclasses.fields(cls)}
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> WINFlowNetsConfig:
@@ -230,3 +289,35 @@ class WINFlowNetsConfig:
     def replace(self, **changes: Any) -> WINFlowNetsConfig:
         """A validated copy with some fields changed (unknown names refused)."""
         return self.from_dict({**self.to_dict(), **changes})
+
+
+def _yaml_value(value: Any) -> str:
+    """A default as YAML that reads back as the same type: 3e-05 is written 0.00003 (YAML 1.1 reads 3e-05 as text)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        text = repr(value)
+        return f"{value:.12f}".rstrip("0") if "e" in text else text
+    return str(value)
+
+
+def defaults_yaml() -> str:
+    """The text of config/winflownets.yaml: every field's default and help, by section, the method's fields first."""
+    fields = {field.name: field for field in dataclasses.fields(WINFlowNetsConfig)}
+    lines = [
+        "# WINFlowNets learning-core defaults: one plain mapping of WINFlowNetsConfig fields.",
+        "# GENERATED from winflow_ros/flownets/config.py (the one source of these defaults) by",
+        "# `python -m winflow_ros.nodes.policy_params`, which also makes config/policy.yaml; a test keeps them equal.",
+        "# docs/learning.md says what each field does and why this value.",
+    ]
+    for title, names in (("the method", WINFlowNetsConfig.method_fields()),
+                         ("probes and ablations: their defaults leave the method as it is", WINFlowNetsConfig.probe_fields())):
+        lines += ["", f"# ==== {title} ===="]
+        for section in SECTIONS:
+            chosen = [fields[name] for name in names if fields[name].metadata["section"] == section]
+            if chosen:
+                lines += ["", f"# {section}"]
+            for field in chosen:
+                entry = f"{field.name}: {_yaml_value(field.default)}"
+                lines.append(f"{entry:<31} # {field.metadata['help']}" if len(entry) < 31 else f"{entry}  # {field.metadata['help']}")
+    return "\n".join(lines) + "\n"

@@ -2,13 +2,13 @@
 
 A thin adapter around winflow_ros.control.online.OnlineLoop: it declares the parameters, moves state
 messages in and commands, episode records and diagnostics out, and calls the sim's ~/reset for
-the loop. One SingleThreadedExecutor runs every callback and none waits on a future
+the loop (SimResetClient). One SingleThreadedExecutor runs every callback and none waits on a future
 (docs/nodes.md says why). Reference: docs/policy.md.
 """
 from __future__ import annotations
 
-import dataclasses
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +29,12 @@ from winflow_common import graph
 from winflow_common.graph import AdaptationRecord, EpisodeRecord, FaultEventRecord, RecordError, qos
 from winflow_common.node_main import InvalidParameterError, spin_node
 from winflow_ros.env import task
-from winflow_ros.flownets import RUNTIME_FIELDS, CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig
-from winflow_ros.control.online import CONFIG_FIELDS, OnlineLoop, OnlineSettings, agent_summary, fitting_agent
+from winflow_ros.flownets import CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig
+from winflow_ros.control.checkpoints import CONFIG_FIELDS, agent_summary, fitting_agent
+from winflow_ros.control.online import OnlineLoop
+from winflow_ros.control.ports import OnlineSettings
 from winflow_ros.control.telemetry import RunTelemetry
+from winflow_ros.nodes import policy_params
 
 NODE_NAME = graph.NODE["policy"].name
 MODES = ("lockstep", "realtime")
@@ -52,6 +55,68 @@ def checkpoint_directory(value: str, node_name: str) -> Path:
     if not value:
         return Path(os.environ.get("ROS_HOME") or "~/.ros").expanduser() / node_name.lstrip("/")
     return Path(os.path.expandvars(value)).expanduser()
+
+
+class SimResetClient:
+    """The sim's ~/reset for the loop, seeded through the sim's ~/set_parameters first when asked.
+
+    One request at a time, never waited on: the answer comes to on_done(success, message).
+    """
+
+    def __init__(self, node: Node, sim_node: str, on_done: Callable[[bool, str], None]) -> None:
+        self._logger = node.get_logger()
+        self._reset_client = node.create_client(Trigger, f"{sim_node}/reset")
+        # A seeded reset (an evaluation episode's fixed target) sets the sim's seed parameter first.
+        self._sim_parameters_client = node.create_client(SetParameters, f"{sim_node}/set_parameters")
+        self._on_done = on_done
+        self._reset_future: Future | None = None
+
+    @property
+    def srv_name(self) -> str:
+        return self._reset_client.srv_name
+
+    def request(self, seed: int | None = None) -> bool:
+        clients = [self._reset_client] + ([self._sim_parameters_client] if seed is not None else [])
+        for client in clients:
+            if not client.service_is_ready():
+                self._logger.warning(f"waiting for {client.srv_name}", throttle_duration_sec=WARNING_PERIOD)
+                return False
+        if seed is None:
+            self._call_reset()
+        else:
+            request = SetParameters.Request(parameters=[Parameter("seed", value=seed).to_parameter_msg()])
+            self._reset_future = self._sim_parameters_client.call_async(request)
+            self._reset_future.add_done_callback(self._on_seed_set)
+        return True
+
+    def _call_reset(self) -> None:
+        self._reset_future = self._reset_client.call_async(Trigger.Request())
+        self._reset_future.add_done_callback(self._on_reset_done)
+
+    def _on_seed_set(self, future: Future) -> None:
+        if future is not self._reset_future:
+            return  # abandoned
+        response = future.result()
+        results = [] if response is None else list(response.results)
+        if not results or not results[0].successful:
+            self._reset_future = None
+            reason = "no answer" if response is None else (results[0].reason if results else "no result")
+            self._on_done(False, f"setting the sim's seed failed: {reason}")
+            return
+        self._call_reset()
+
+    def _on_reset_done(self, future: Future) -> None:
+        if future is not self._reset_future:
+            return  # abandoned (timed out or the sim went away)
+        self._reset_future = None
+        response = future.result()
+        self._on_done(response is not None and response.success, "no answer" if response is None else response.message)
+
+    def abandon(self) -> None:
+        if self._reset_future is not None:
+            for client in (self._reset_client, self._sim_parameters_client):
+                client.remove_pending_request(self._reset_future)
+            self._reset_future = None
 
 
 class PolicyNode(Node):
@@ -80,10 +145,8 @@ class PolicyNode(Node):
         self._phase_pub = self.create_publisher(String, graph.PHASE.name, qos(graph.PHASE))
         self._adaptation_pub = self.create_publisher(String, graph.ADAPTATION.name, qos(graph.ADAPTATION))
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, graph.DIAGNOSTICS.name, qos(graph.DIAGNOSTICS))
-        self._reset_client = self.create_client(Trigger, f"{self._param('sim_node')}/reset")
-        # A seeded reset (an evaluation episode's fixed target) sets the sim's seed parameter first.
-        self._sim_parameters_client = self.create_client(SetParameters, f"{self._param('sim_node')}/set_parameters")
-        self._reset_future: Future | None = None
+        self._resets = SimResetClient(self, self._param("sim_node"),
+                                      lambda success, message: self._loop.on_reset_done(success, message))
         self._telemetry: RunTelemetry | None = None
         if self._param("tensorboard_dir"):
             self._telemetry = RunTelemetry(Path(os.path.expandvars(self._param("tensorboard_dir"))).expanduser())
@@ -104,19 +167,12 @@ class PolicyNode(Node):
         self.get_logger().info(
             f"{self._param('mode')} mode, variant {self._config.variant}, seed {self._config.seed}, "
             f"phase {agent.phase}, training {agent.training}, matmul precision {agent.precision} "
-            f"({self._config.matmul_precision}); resets via {self._reset_client.srv_name}")
+            f"({self._config.matmul_precision}); resets via {self._resets.srv_name}")
 
     # ---- parameters -------------------------------------------------------------------------
 
     def _declare_parameters(self) -> None:
-        rules = WINFlowNetsConfig.field_rules()
-        for config_field in dataclasses.fields(WINFlowNetsConfig):
-            name = config_field.name
-            fixed = name not in RUNTIME_FIELDS
-            self.declare_parameter(name, config_field.default, ParameterDescriptor(
-                description=f"WINFlowNets {name} (docs/learning.md)"
-                            + (" - fixed once the node runs" if fixed else " - takes effect at the next update"),
-                additional_constraints=rules[name], read_only=fixed))
+        policy_params.declare_learning_parameters(self)
         self.declare_parameter("mode", "lockstep", ParameterDescriptor(
             description="lockstep: train at episode ends between commands; realtime: train in a thread, "
                         "act with an actor copy", additional_constraints=" | ".join(MODES), read_only=True))
@@ -222,48 +278,10 @@ class PolicyNode(Node):
         self._command_pub.publish(Float64MultiArray(data=[float(a) for a in action]))
 
     def request_reset(self, seed: int | None = None) -> bool:
-        clients = [self._reset_client] + ([self._sim_parameters_client] if seed is not None else [])
-        for client in clients:
-            if not client.service_is_ready():
-                self.get_logger().warning(f"waiting for {client.srv_name}", throttle_duration_sec=WARNING_PERIOD)
-                return False
-        if seed is None:
-            self._call_reset()
-        else:
-            request = SetParameters.Request(parameters=[Parameter("seed", value=seed).to_parameter_msg()])
-            self._reset_future = self._sim_parameters_client.call_async(request)
-            self._reset_future.add_done_callback(self._on_seed_set)
-        return True
-
-    def _call_reset(self) -> None:
-        self._reset_future = self._reset_client.call_async(Trigger.Request())
-        self._reset_future.add_done_callback(self._on_reset_done)
-
-    def _on_seed_set(self, future: Future) -> None:
-        if future is not self._reset_future:
-            return  # abandoned
-        response = future.result()
-        results = [] if response is None else list(response.results)
-        if not results or not results[0].successful:
-            self._reset_future = None
-            reason = "no answer" if response is None else (results[0].reason if results else "no result")
-            self._loop.on_reset_done(False, f"setting the sim's seed failed: {reason}")
-            return
-        self._call_reset()
-
-    def _on_reset_done(self, future: Future) -> None:
-        if future is not self._reset_future:
-            return  # abandoned (timed out or the sim went away)
-        self._reset_future = None
-        response = future.result()
-        self._loop.on_reset_done(response is not None and response.success,
-                                 "no answer" if response is None else response.message)
+        return self._resets.request(seed)
 
     def abandon_reset(self) -> None:
-        if self._reset_future is not None:
-            for client in (self._reset_client, self._sim_parameters_client):
-                client.remove_pending_request(self._reset_future)
-            self._reset_future = None
+        self._resets.abandon()
 
     def publish_episode(self, record: EpisodeRecord, training_return: float | None) -> None:
         if training_return is not None:

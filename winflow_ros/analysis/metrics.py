@@ -1,8 +1,11 @@
-"""The paper's evaluation metrics on learning curves (pure numpy, no ROS, no torch).
+"""The run metrics, one home for the benchmark and the analysis of bags (pure numpy, no ROS, no torch).
 
 A learning curve is a sequence of evaluation points: at each one the policy ran `n` deterministic
 episodes and the point holds their mean dense return and its standard deviation. The definitions
-here are the ones docs/experiments.md states; the report and the per-run summaries both use them.
+here are the ones docs/experiments.md (the benchmark) and docs/policy.md (`analyze`) state: final
+performance, sample efficiency, the across-seed band, recovery after a fault switch (its threshold,
+the steps to reach it, the reference level it is measured against) and the fault monitor's
+detection delay and false alarms.
 
 Standard deviations of evaluation returns and of the final performance are population standard
 deviations (numpy's default, ddof=0), as winflow_ros.flownets.trainer.evaluate reports them. The
@@ -11,16 +14,23 @@ t interval is 4.3 standard errors wide and reached above 0, the highest possible
 bootstrap band stays inside the range of the seeds' values. With 3 seeds it is nearly that range
 and covers the true mean only about 75 % of the time (2 seeds: 51 %, 10 seeds: 90 %; simulated),
 so it is labelled by its percentiles, not as a 95 % interval.
+
+Recovery after a switch into a fault is measured against what a fresh learner reaches on that broken
+arm (FRESH_LEARNER_LEVELS): a damaged arm can never reach its intact level again. SB3 SAC (default
+hyperparameters) learned each broken arm from scratch (docs/benchmarks.md, "Reference levels on the
+broken arm", has the command and every seed). After a repair (a switch to none) the reference is the
+level before the first fault.
 """
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 FINAL_EVALUATIONS = 20  # the paper: mean and std of the last 20 evaluations
+SAMPLED_EPISODES = 20  # training episodes (actions sampled from F) averaged for the sampled return
 
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 0  # the bands are a deterministic function of the curves
@@ -206,3 +216,35 @@ def steps_to_recover(steps: Sequence[int], values: Sequence[float], threshold: f
         return None
     first = 0 if below.size == 0 else int(below[-1]) + 1
     return int(step_array[first + window - 1])
+
+
+# Mean over seeds 0 and 1 of fresh SAC's final return (mean of its last 3 evaluations on the benchmark's
+# 10 evaluation episodes) after FRESH_STEPS env steps under the fault: bench/bench_adaptation.py --sac
+# (docs/results/adaptation/runs.json). Per seed: actuator damage -7.18, -7.15; reduced ROM -5.96, -5.18.
+# None where it is not measured (combinations of effects).
+FRESH_STEPS = 10_000
+FRESH_LEARNER_LEVELS: dict[str, float] = {"actuator_damage": -7.16, "reduced_rom": -5.57}
+
+
+def recovery_reference(fault: str, pre_fault_level: float | None, levels: Mapping[str, float] | None = None
+                       ) -> tuple[float | None, str | None]:
+    """(level, kind) that recovery after a switch to `fault` is measured against: the fault's fresh-learner
+    level (levels, default FRESH_LEARNER_LEVELS) for a fault, the pre-fault level for a repair ('none');
+    (None, None) where no level is known."""
+    if fault == "none":
+        reference, kind = pre_fault_level, "pre-fault"
+    else:
+        reference, kind = (FRESH_LEARNER_LEVELS if levels is None else levels).get(fault), "fresh learner"
+    return (None, None) if reference is None else (reference, kind)
+
+
+def first_detection(detection_steps: Sequence[int], switch_step: int, until_step: float) -> int | None:
+    """Env step of the fault monitor's first detection after a switch at switch_step and at or before
+    until_step (the next switch, inf for the last); None when it detected nothing there. The detection
+    delay is this minus switch_step."""
+    return next((step for step in detection_steps if switch_step < step <= until_step), None)
+
+
+def false_alarms(detection_steps: Sequence[int], first_switch_step: float) -> int:
+    """Detections at or before the first fault switch (inf: a run without a switch, every detection)."""
+    return sum(1 for step in detection_steps if step <= first_switch_step)

@@ -1,0 +1,77 @@
+"""The agent's parts on their own: the flow-reward table, the phase schedule, G's update step, the reaction's sampling."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from winflow_ros.flownets import FLOW_REWARDS, WINFlowNetsConfig
+from winflow_ros.flownets.adaptation import FaultMonitor, detector_settings
+from winflow_ros.flownets.buffer import EpisodeReplayBuffer
+from winflow_ros.flownets.losses import FLOW_LOSSES
+from winflow_ros.flownets.networks import RetrievalNetwork
+from winflow_ros.flownets.phases import VARIANT_TABLE, PhaseSchedule
+from winflow_ros.flownets.retrieval_update import RetrievalUpdate
+
+CONFIG = WINFlowNetsConfig(warmup_steps=100, retrieval_batch_size=8, retrieval_lr_start=1e-4, retrieval_lr=3e-4)
+
+
+def retrieval_update(buffer: EpisodeReplayBuffer) -> RetrievalUpdate:
+    return RetrievalUpdate(RetrievalNetwork(3, 1, 8, 1), CONFIG.retrieval_lr_start, buffer, True,
+                           np.random.default_rng(0), "ieee")
+
+
+def filled_buffer(steps: int) -> EpisodeReplayBuffer:
+    buffer = EpisodeReplayBuffer(100, 3, 1)
+    for step in range(steps):
+        buffer.add(np.full(3, step, np.float32), np.zeros(1, np.float32), -1.0, np.full(3, step + 1, np.float32),
+                   0.5, step == steps - 1)
+    buffer.close_episode()
+    return buffer
+
+
+def test_every_flow_reward_has_its_loss_class():
+    assert set(FLOW_LOSSES) == set(FLOW_REWARDS)
+    assert [name for name, loss in FLOW_LOSSES.items() if loss.soft] == ["exp_return"]
+    config = WINFlowNetsConfig(flow_nstep=3)
+    assert FLOW_LOSSES["exp_return"].log_flow_scale(config) == config.flow_beta
+    assert FLOW_LOSSES["exp_return"].outflow_steps(config) == 3
+    assert (FLOW_LOSSES["exp_dense"].log_flow_scale(config), FLOW_LOSSES["exp_dense"].outflow_steps(config)) == (1.0, 1)
+
+
+def test_phase_schedule_routes_transitions_and_ends_the_warmup_at_an_episode_end():
+    assert PhaseSchedule(VARIANT_TABLE["winflownets"], 0).phase == "dual"
+    assert PhaseSchedule(VARIANT_TABLE["cflownets"], 100).collects_for_retrieval
+    assert PhaseSchedule(VARIANT_TABLE["winflownets_v2"], 100).collects_for_retrieval
+    schedule = PhaseSchedule(VARIANT_TABLE["winflownets"], 100)
+    assert schedule.acts_uniformly and not schedule.collects_for_retrieval
+    update = retrieval_update(filled_buffer(50))
+    first = schedule.end_episode(CONFIG, 50, 0, 50, update)
+    assert first["retrieval_lr"] == pytest.approx(1e-4) and first["retrieval_loss"] is not None
+    assert schedule.phase == "warmup"
+    second = schedule.end_episode(CONFIG, 100, 0, 50, update)
+    assert second["retrieval_lr"] == pytest.approx(2e-4)   # halfway up the ramp at the episode's start
+    assert schedule.phase == "dual" and update.lr == pytest.approx(3e-4)
+    assert schedule.end_episode(CONFIG, 150, 0, 50, update) is None   # the dual phase's updates are the agent's
+    with pytest.raises(ValueError, match="unknown phase"):
+        schedule.load("cooldown")
+
+
+def test_retrieval_update_trains_counts_and_freezes():
+    assert retrieval_update(EpisodeReplayBuffer(10, 3, 1)).train(5, CONFIG) is None   # nothing stored yet
+    update = retrieval_update(filled_buffer(20))
+    before = [p.detach().clone() for p in update.retrieval.parameters()]
+    assert update.train(3, CONFIG) > 0 and update.updates == 3
+    assert not all(torch.equal(a, b) for a, b in zip(before, update.retrieval.parameters()))
+    update.freeze()
+    assert update.frozen and not any(p.requires_grad for p in update.retrieval.parameters())
+
+
+def test_the_reaction_widens_sampling_only_while_it_runs():
+    config = WINFlowNetsConfig(adapt_sampling_temperature=4.0)
+    monitor = FaultMonitor(detector_settings(config))
+    assert monitor.sampling_scale(config, 100.0, 10) == 100.0
+    monitor.reacting_from, monitor.reacting_until = 0, 50
+    assert monitor.sampling_scale(config, 100.0, 10) == 25.0
+    assert monitor.sampling_scale(config.replace(reaction=False), 100.0, 10) == 100.0
+    assert monitor.sampling_scale(config, 100.0, 50) == 100.0
