@@ -250,15 +250,17 @@ class FaultSpec:
         for effect in EFFECTS.values():
             effect.check(self, n_actuators)
 
+    def parameter_values(self) -> dict[str, Any]:
+        """Every fault injector parameter (FAULT_PARAMETERS) of this spec, tuples as lists: from_parameters' inverse."""
+        values = {name: getattr(self, field) for name, field in FAULT_PARAMETERS.items()}
+        return {name: list(value) if isinstance(value, tuple) else value for name, value in values.items()}
+
     def settings(self) -> dict[str, Any]:
         """The settings that matter for this fault, under their parameter names."""
         self.validate()
-        values: dict[str, Any] = {}
-        for effect in self.effects:
-            for setting in effect.settings:
-                value = getattr(self, setting.field)
-                values[effect.parameter(setting)] = list(value) if isinstance(value, tuple) else value
-        return values
+        values = self.parameter_values()
+        return {effect.parameter(setting): values[effect.parameter(setting)]
+                for effect in self.effects for setting in effect.settings}
 
     def knob_values(self) -> dict[str, list[float]]:
         """Every knob's value under this fault: the intact arm's, changed by the fault's effects."""

@@ -121,6 +121,7 @@ def test_knob_values_read_back_give_the_fault_and_its_settings(name, settings):
     back = FaultSpec.from_knob_values(spec.knob_values())
     assert back.name == name and back.settings() == spec.settings()
     assert back.knob_values() == spec.knob_values()
+    assert FaultSpec.from_parameters(spec.parameter_values()) == spec  # the injector's parameters of a spec
 
 
 def test_knob_values_of_no_catalogue_fault_are_refused_with_a_reason():

@@ -82,16 +82,15 @@ class FaultInjectorNode(Node):
         def descriptor(description: str, constraints: str = "", **fields) -> ParameterDescriptor:
             return ParameterDescriptor(description=description, additional_constraints=constraints, **fields)
 
-        defaults = FaultSpec()
-        self.declare_parameter("fault", defaults.name, descriptor(
+        defaults = FaultSpec().parameter_values()
+        self.declare_parameter("fault", defaults["fault"], descriptor(
             "the fault the arm should have", " | ".join(FAULT_NAMES)))
         for effect in EFFECTS.values():  # one parameter per setting of each effect in the fault catalogue
             for setting in effect.settings:
-                default = getattr(defaults, setting.field)
                 ranges = {"floating_point_range": [FloatingPointRange(from_value=0.0, to_value=1.0)]
                           } if setting.unit_interval else {}
-                self.declare_parameter(effect.parameter(setting), list(default) if isinstance(default, tuple) else default,
-                                       descriptor(setting.description, setting.constraints, **ranges))
+                name = effect.parameter(setting)
+                self.declare_parameter(name, defaults[name], descriptor(setting.description, setting.constraints, **ranges))
         self.declare_parameter("sim_node", "reacher_sim", descriptor(
             "name of the sim node whose parameters carry the fault (relative names follow the namespace)",
             read_only=True))
@@ -253,8 +252,7 @@ class FaultInjectorNode(Node):
         self.get_logger().info(f"the sim already has fault {spec.name!r} ({spec.settings()}): adopting it")
         self._switch_source = "sim"
         result = self.set_parameters_atomically([  # one switch, not one per setting
-            Parameter(name, value=list(value) if isinstance(value, tuple) else value)
-            for name, field in FAULT_PARAMETERS.items() for value in [getattr(spec, field)]])
+            Parameter(name, value=value) for name, value in spec.parameter_values().items()])
         self._switch_source = "parameter"
         if not result.successful:
             self.get_logger().error(f"adopting the sim's fault {spec.name!r} refused: {result.reason}")
