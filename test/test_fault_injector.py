@@ -82,6 +82,19 @@ def switch(graph, **values) -> dict:
     return matching()
 
 
+def parameters_after_a_restart(driver, node_name: str, names: list[str], attempts: int = 5) -> dict:
+    """A restarted node's parameters. The killed process's service can linger on the graph: a request sent
+    before the new one is matched reaches only the dead one and is never answered, so it is sent again."""
+    from winflow_common.graph import ServiceError
+
+    for _ in range(attempts - 1):
+        try:
+            return driver.get_parameters(node_name, names)
+        except ServiceError:
+            pass
+    return driver.get_parameters(node_name, names)
+
+
 def sim_fault_parameters(driver) -> dict:
     return driver.get_parameters("reacher_sim", SIM_FAULT_PARAMETERS)
 
@@ -267,7 +280,7 @@ def test_a_restarted_sim_gets_the_fault_again(graph, logs):
                 wait_until(lambda: len(events.events) > generation, 60, driver.spin,
                            what=f"the fault applied to sim {generation + 1}")
                 assert events.events[-1]["fault"] == "actuator_damage"
-                assert driver.get_parameters("/sim_restart/reacher_sim", ["actuator_scale"]) == {
+                assert parameters_after_a_restart(driver, "/sim_restart/reacher_sim", ["actuator_scale"]) == {
                     "actuator_scale": [0.25, 0.25]}
                 if generation == 0:
                     os.killpg(sim.pid, signal.SIGKILL)
@@ -305,7 +318,7 @@ def test_a_restarted_injector_keeps_the_sims_fault(graph, logs):
             assert [(e["fault"], e["source"]) for e in events.events[1:]] == [("actuator_damage", "sim")]
             assert events.events[1]["settings"] == {"actuator_damage.scale": 0.5, "actuator_damage.actuators": [1]}
             assert driver.get_parameters(sim_name, ["actuator_scale"]) == {"actuator_scale": [1.0, 0.5]}
-            assert driver.get_parameters(injector_name, ["fault", "actuator_damage.scale"]) == {
+            assert parameters_after_a_restart(driver, injector_name, ["fault", "actuator_damage.scale"]) == {
                 "fault": "actuator_damage", "actuator_damage.scale": 0.5}
         assert "the sim already has fault 'actuator_damage'" in restarted_log.read_text()
         assert "schedule 't=0.0:none' is past; the sim's fault 'actuator_damage' is kept" in restarted_log.read_text()
