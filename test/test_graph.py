@@ -58,3 +58,45 @@ def test_an_adaptation_record_round_trips_and_needs_a_kind_and_a_step():
 
 def test_node_and_topic_names_are_unique():
     assert len({node.name for node in NODES}) == len(NODES) and len({topic.name for topic in TOPICS}) == len(TOPICS)
+
+
+@pytest.mark.ros_graph
+def test_an_idempotent_call_is_sent_again_until_the_server_answers():
+    """A request the server does not answer in time is withdrawn and sent again (resend_every); without it
+    the one request waits. Here the server does not spin for its first 1.5 s, as a busy or late-matched one."""
+    import time
+
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from std_srvs.srv import SetBool
+
+    from ros_helpers import ros_node
+    from winflow_common.graph import call_service
+
+    with ros_node("caller") as caller:
+        server = Node("slow_server", context=caller.context)
+        requests = []
+
+        def answer(request, response):
+            requests.append(request.data)
+            response.success = True
+            return response
+
+        server.create_service(SetBool, "slow_pause", answer)
+        client = caller.create_client(SetBool, "slow_pause")
+        caller_executor = SingleThreadedExecutor(context=caller.context)
+        server_executor = SingleThreadedExecutor(context=caller.context)
+        caller_executor.add_node(caller)
+        server_executor.add_node(server)
+        server_starts = time.monotonic() + 1.5
+
+        def spin(seconds: float) -> None:
+            caller_executor.spin_once(timeout_sec=seconds)
+            if time.monotonic() > server_starts:
+                server_executor.spin_once(timeout_sec=0.0)
+
+        try:
+            assert call_service(client, SetBool.Request(data=True), spin, timeout=10.0, resend_every=0.5).success
+            assert len(requests) >= 2, "the withdrawn requests reach the server too: it was asked again"
+        finally:
+            server.destroy_node()

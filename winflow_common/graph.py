@@ -234,22 +234,30 @@ class ServiceError(RuntimeError):
     """A service that is not there or did not answer in time."""
 
 
-def call_service(client: Any, request: Any, spin: Callable[[float], None], timeout: float = 10.0) -> Any:
+def call_service(client: Any, request: Any, spin: Callable[[float], None], timeout: float = 10.0,
+                 resend_every: float | None = None) -> Any:
     """Call a service from a node that spins itself (the main job, tests, benches) and return the answer.
 
     `spin(seconds)` handles the node's callbacks for up to that long. ServiceError when the service
     does not appear or answer within `timeout` s each (the request is then withdrawn).
+    `resend_every` (s), for idempotent requests only: withdraw an unanswered request and send it again.
+    A service can be on the graph before its server's reply writer has matched this client's reader;
+    Fast DDS then drops the reply, and the request would wait for nothing until the timeout.
     """
     deadline = time.monotonic() + timeout
     while not client.service_is_ready():
         if time.monotonic() > deadline:
             raise ServiceError(f"{client.srv_name} is not available")
         spin(0.1)
-    future = client.call_async(request)
     deadline = time.monotonic() + timeout
-    while not future.done() and time.monotonic() < deadline:
-        spin(0.1)
-    if future.result() is None:
+    while True:
+        future = client.call_async(request)
+        sent = time.monotonic()
+        resend_at = deadline if resend_every is None else min(deadline, sent + resend_every)
+        while not future.done() and time.monotonic() < resend_at:
+            spin(0.1)
+        if future.result() is not None:
+            return future.result()
         client.remove_pending_request(future)
-        raise ServiceError(f"{client.srv_name} did not answer within {timeout:.0f} s")
-    return future.result()
+        if time.monotonic() >= deadline:
+            raise ServiceError(f"{client.srv_name} did not answer within {timeout:.0f} s")

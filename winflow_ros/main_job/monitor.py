@@ -61,9 +61,9 @@ class Monitor:
     def service_ready(self, service: str) -> bool:
         return any(name == service for name, _ in self.node.get_service_names_and_types())
 
-    def _call(self, client, request, timeout: float = 10.0):
+    def _call(self, client, request, timeout: float = 10.0, resend_every: float | None = None):
         try:
-            return call_service(client, request, self.spin, timeout)
+            return call_service(client, request, self.spin, timeout, resend_every)
         except ServiceError as error:
             raise RunError(str(error)) from None
 
@@ -75,7 +75,8 @@ class Monitor:
             raise RunError(f"the fault injector refused fault {fault!r}: {result.reason}")
 
     def pause_sim(self, paused: bool) -> None:
-        if not self._call(self._pause, SetBool.Request(data=paused)).success:
+        # Idempotent: a reply lost to a late DDS match is asked for again (CI once lost one).
+        if not self._call(self._pause, SetBool.Request(data=paused), timeout=30.0, resend_every=3.0).success:
             raise RunError(f"the sim refused pause={paused}")
 
     def save_checkpoint(self) -> str:
@@ -87,7 +88,7 @@ class Monitor:
 
     def recorder_hears_everyone(self) -> bool:
         """True once the recorder has matched, on every topic it records, each publisher this node sees."""
-        matched = json.loads(self._call(self._matched, Trigger.Request()).message)
+        matched = json.loads(self._call(self._matched, Trigger.Request(), timeout=30.0, resend_every=3.0).message)
         return all(count >= self.node.count_publishers(topic) for topic, count in matched.items())
 
     def close(self) -> None:
