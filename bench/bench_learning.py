@@ -75,50 +75,72 @@ def parse_config(spec: str) -> tuple[str, WINFlowNetsConfig]:
 
 
 # ------------------------------------------------------------------------------------ throughput
-def flow_steps_per_second(config: WINFlowNetsConfig, steps: int, seed: int) -> float:
-    """Env steps per second of run_episode (acting, storing, every update) over about `steps` steps."""
+class Rate:
+    """Env steps per wall second and per CPU second of this (single-threaded) process over one measurement.
+
+    Beside other processes the wall rate is what the OS left this one; the CPU rate is the work itself,
+    so ratios of CPU rates compare two learners fairly on a loaded machine (this project's usual case).
+    """
+
+    def __init__(self) -> None:
+        self.wall, self.cpu, self.steps = time.perf_counter(), time.process_time(), 0
+
+    def stop(self, steps: int) -> Rate:
+        self.steps = steps
+        self.wall, self.cpu = steps / (time.perf_counter() - self.wall), steps / (time.process_time() - self.cpu)
+        return self
+
+    def __truediv__(self, other: Rate) -> tuple[float, float]:
+        return self.wall / other.wall, self.cpu / other.cpu
+
+    def __str__(self) -> str:
+        return f"{self.wall:8.1f} env steps/s ({self.cpu:.1f} per CPU second)"
+
+
+def flow_steps_per_second(config: WINFlowNetsConfig, steps: int, seed: int) -> Rate:
+    """Rate of run_episode (acting, storing, every update) over about `steps` steps."""
     env = make_env(seed=seed)
     agent = WINFlowNetsAgent(config, STATE_DIM, ACTION_DIM)
     start_phase = agent.phase
-    started, begin = time.perf_counter(), agent.env_steps
+    rate, begin = Rate(), agent.env_steps
     while agent.env_steps - begin < steps:
         run_episode(env, agent)
         if agent.phase != start_phase:  # measure one phase only
             raise RuntimeError(f"phase changed from {start_phase} to {agent.phase} during the measurement")
-    return (agent.env_steps - begin) / (time.perf_counter() - started)
+    return rate.stop(agent.env_steps - begin)
 
 
-def dual_steps_per_second(config: WINFlowNetsConfig, warmup: int, steps: int, seed: int) -> float:
+def dual_steps_per_second(config: WINFlowNetsConfig, warmup: int, steps: int, seed: int) -> Rate:
     """Dual-phase rate: a short warm-up (not timed) fills the buffer, then `steps` timed dual steps."""
     env = make_env(seed=seed)
     agent = WINFlowNetsAgent(config.replace(warmup_steps=warmup), STATE_DIM, ACTION_DIM)
     while agent.phase != "dual":
         run_episode(env, agent)
-    started, begin = time.perf_counter(), agent.env_steps
+    rate, begin = Rate(), agent.env_steps
     while agent.env_steps - begin < steps:
         run_episode(env, agent)
-    return (agent.env_steps - begin) / (time.perf_counter() - started)
+    return rate.stop(agent.env_steps - begin)
 
 
-def sac_steps_per_second(steps: int, seed: int) -> float:
-    """SB3 SAC, default hyperparameters, env steps per second after learning_starts (all its updates)."""
+def sac_steps_per_second(steps: int, seed: int) -> Rate:
+    """SB3 SAC, default hyperparameters: its rate after learning_starts (all its updates)."""
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Clock(BaseCallback):
         def __init__(self, learning_starts: int) -> None:
             super().__init__()
-            self.learning_starts, self.started = learning_starts, 0.0
+            self.learning_starts, self.rate = learning_starts, Rate()
 
         def _on_step(self) -> bool:
             if self.num_timesteps == self.learning_starts:
-                self.started = time.perf_counter()
+                self.rate = Rate()
             return True
 
     model = SAC("MlpPolicy", make_env(seed=seed), seed=seed, device="cpu")
     clock = Clock(model.learning_starts)
     model.learn(total_timesteps=model.learning_starts + steps, callback=clock)
-    return steps / (time.perf_counter() - clock.started)
+    return clock.rate.stop(steps)
 
 
 def bench_throughput(args: argparse.Namespace) -> None:
@@ -135,21 +157,26 @@ def bench_throughput(args: argparse.Namespace) -> None:
     native = "yes" if NATIVE_BF16_FLAGS & cpu_flags() else "no"
     print(f"matmul_precision {config.matmul_precision} -> {precision} on this CPU (native bf16 products: {native})")
     warm = flow_steps_per_second(config, args.warmup_steps, seed=0)
-    print(f"  WINFlowNets warm-up phase : {warm:8.1f} env steps/s over {args.warmup_steps} steps")
+    print(f"  WINFlowNets warm-up phase : {warm} over {args.warmup_steps} steps")
     dual = dual_steps_per_second(config, warmup=1000, steps=args.dual_steps, seed=0)
-    print(f"  WINFlowNets dual phase    : {dual:8.1f} env steps/s over {args.dual_steps} steps (target: at least SB3 SAC's rate)")
+    print(f"  WINFlowNets dual phase    : {dual} over {args.dual_steps} steps (target: 1.5x SB3 SAC)")
     sac = sac_steps_per_second(args.sac_steps, seed=0)
-    print(f"  SB3 SAC (defaults)        : {sac:8.1f} env steps/s over {args.sac_steps} steps after learning_starts")
-    print(f"  ratio dual / SAC          : {dual / sac:8.2f}")
+    print(f"  SB3 SAC (defaults)        : {sac} over {args.sac_steps} steps after learning_starts")
+    print("  ratio dual / SAC          : {:8.2f} (per CPU second {:.2f})".format(*dual / sac))
     # The other precision on this CPU: what `auto` chose against (docs/benchmarks.md, "Precision by CPU").
     other = "ieee" if precision == "bf16" else "bf16"
     alternative = dual_steps_per_second(config.replace(matmul_precision=other), warmup=1000, steps=args.dual_steps, seed=0)
-    print(f"  WINFlowNets dual, {other:4s}   : {alternative:8.1f} env steps/s; ratio to SAC {alternative / sac:.2f}")
+    print("  WINFlowNets dual, {:4s}   : {}; ratio to SAC {:.2f} (per CPU second {:.2f})".format(
+        other, alternative, *alternative / sac))
+    for name, candidate in map(parse_config, args.config or []):
+        rate = dual_steps_per_second(candidate, warmup=1000, steps=args.dual_steps, seed=0)
+        print("  WINFlowNets dual, {:8s}: {}; ratio to SAC {:.2f} (per CPU second {:.2f})".format(name, rate, *rate / sac))
     if precision == "bf16":
         # The same reduced-precision matrix products given to SAC: how much of the ratio is that setting.
         with matmul_precision("bf16"):
             sac_same = sac_steps_per_second(args.sac_steps, seed=0)
-        print(f"  SB3 SAC, bf16 matmuls     : {sac_same:8.1f} env steps/s; ratio at equal precision {dual / sac_same:.2f}")
+        print("  SB3 SAC, bf16 matmuls     : {}; ratio at equal precision {:.2f} (per CPU second {:.2f})".format(
+            sac_same, *dual / sac_same))
 
 
 # ------------------------------------------------------------------------------------ latency
@@ -357,6 +384,8 @@ def main() -> None:
         sub.add_argument("--warmup-steps", type=int, default=1000)
         sub.add_argument("--dual-steps", type=int, default=3000)
         sub.add_argument("--sac-steps", type=int, default=3000)
+        sub.add_argument("--config", action="append",
+                         help="name:field=value,...: also the dual rate of that config (throughput)")
     for sub in (latency, every):
         sub.add_argument("--calls", type=int, default=5000)
     for sub in (memory, every):
