@@ -57,8 +57,14 @@ def test_the_fault_phase_continues_with_the_normal_phase_buffer(method):
         assert 0 < counters["sampled_episodes"] <= 20 and -200 < counters["sampled_return"] < 0
         # The flow methods' fault monitor: its detections (none in these few episodes, before its baseline is set).
         assert result["detections"] == []
+        # The series the detector saw: G's error on each dual-phase episode, at that episode's env step.
+        signal = result["detector_signal"]
+        steps = [step for step, _ in signal]
+        assert len(steps) >= 2 and steps[-1] == NORMAL_STEPS + FAULT_STEPS
+        assert all(later - earlier == 50 for earlier, later in zip(steps, steps[1:]))  # one per 50-step episode
+        assert all(value > 0 for _, value in signal)
     else:
-        assert result["detections"] is None  # no detector
+        assert result["detections"] is None and result["detector_signal"] is None  # no detector
 
 
 def test_ppo_has_no_replay_buffer_to_carry():
@@ -100,6 +106,7 @@ def test_a_resumed_run_gives_the_records_of_an_uninterrupted_one(tmp_path, metho
     assert without_wall_time(resumed["records"]) == without_wall_time(straight["records"])
     assert resumed["counters"] == straight["counters"]  # the sampled returns are carried in the checkpoint
     assert resumed["detections"] == straight["detections"]
+    assert resumed["detector_signal"] == straight["detector_signal"]
 
 
 @pytest.mark.parametrize("method", ["winflownets", "sac"])

@@ -329,6 +329,7 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
     agent.save(tmp_path / "agent.ckpt")
     loaded = WINFlowNetsAgent.load(tmp_path / "agent.ckpt")
     assert loaded.detections == agent.detections
+    assert loaded.monitor.signals == agent.monitor.signals and len(agent.monitor.signals) >= 40
     assert loaded.monitor.state_dict()["change"] == agent.monitor.state_dict()["change"]
     assert loaded.monitor.reference is not None
 

@@ -141,3 +141,24 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
         0.005, 10, False, 50)
     Config.reaction = False
     assert monitor.plan(Config, records[1]["env_step"] + 100, buffer_size=10_000).recent_window == 0
+
+
+
+def test_a_replay_finds_what_the_live_detector_found_and_min_level_drops_rises_of_tiny_errors():
+    from winflow_ros.flownets.detector import replay_changes
+
+    rows = SERIES["seed0"]["rows"]
+    series = [(env_step, error) for env_step, _, error in rows]
+    live, detector = [], ChangeDetector(DetectorSettings(), "up")
+    for env_step, error in series:  # the monitor's change test: re-armed after each detection
+        if (detection := detector.update(error, env_step)) is not None:
+            live.append(detection)
+            detector = ChangeDetector(DetectorSettings(), "up")
+    assert replay_changes(series, DetectorSettings()) == live and live
+    # A ten-fold rise from 1e-4 is a change in log space, and still an error far below 0.01.
+    rng = np.random.default_rng(0)
+    tiny = [(50 * (i + 1), float(np.exp(rng.normal(-9.2 if i < 100 else -6.9, 0.3)))) for i in range(200)]
+    assert len(replay_changes(tiny, DetectorSettings())) == 1
+    assert replay_changes(tiny, DetectorSettings(), min_level=0.01) == []
+    with pytest.raises(ValueError, match="min_level"):
+        replay_changes(tiny, DetectorSettings(), min_level=-1.0)

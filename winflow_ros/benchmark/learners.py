@@ -117,6 +117,10 @@ class FlowNetsLearner:
         """The agent's fault detections (adaptation.FaultMonitor records; env_step is the run's env step)."""
         return [dict(record) for record in self.agent.detections]
 
+    def detector_signal(self) -> list[list[float]]:
+        """[env step, G's error] of every episode the fault monitor tested (the signal its CUSUM saw)."""
+        return [[step, value] for step, value in self.agent.monitor.signals]
+
     def extra_counters(self) -> dict[str, Any]:
         """Also the sampled return: mean dense return of the last SAMPLED_EPISODES dual-phase training
         episodes (null when there were none)."""
@@ -270,6 +274,9 @@ class SB3Learner:
         """SB3 methods have no fault detector."""
         return None
 
+    def detector_signal(self) -> None:
+        return None
+
 
 def _plain(value: Any) -> Any:
     """A JSON-friendly version of a hyperparameter value."""
@@ -312,6 +319,8 @@ class Learner(Protocol):
     def extra_counters(self) -> dict[str, Any]: ...
 
     def detections(self) -> list[dict[str, Any]] | None: ...
+
+    def detector_signal(self) -> list[list[float]] | None: ...
 
 
 def learner_class(method: str) -> type[FlowNetsLearner] | type[SB3Learner]:

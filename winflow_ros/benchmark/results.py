@@ -123,6 +123,8 @@ def build_summary(result: dict[str, Any], settings: metrics.SampleEfficiencySett
         "counters": result["counters"],
         # The flow methods' fault monitor records (env_step: the run's env step); null for methods without one.
         "detections": result.get("detections"),
+        # [env step, G's error] per tested episode, what the detector saw (bench/bench_detector.py replays it).
+        "detector_signal": result.get("detector_signal"),
         "timing": result["timing"],
         "versions": result["versions"],
     }

@@ -286,6 +286,7 @@ class _Run:
             "env_steps": self.learner.env_steps,
             "counters": self.learner.extra_counters(),
             "detections": self.learner.detections(),
+            "detector_signal": self.learner.detector_signal(),
             "timing": {
                 **dataclasses.asdict(timing),
                 "train_s": train_s,

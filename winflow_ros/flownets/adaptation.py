@@ -66,6 +66,9 @@ class FaultMonitor:
         self.revert = ChangeDetector(settings, "down")
         self.reference: RetrievalNetwork | None = None  # G as it was at the last change
         self.detections: list[dict[str, Any]] = []
+        # (env step, G's error) of every tested episode: the series a run's detector saw, so other
+        # detector settings can be replayed on it offline (bench/bench_detector.py).
+        self.signals: list[tuple[int, float]] = []
         self.reacting_from: int | None = None  # change point of the detection being reacted to
         self.reacting_until = 0                # env step the reaction ends at
 
@@ -95,6 +98,7 @@ class FaultMonitor:
         react_for: env steps of reaction to start on a detection (0: detect only).
         """
         current = self.retrieval_error(retrieval, obs, action, next_obs)
+        self.signals.append((env_step, current))
         detection: Detection | None = None
         kind = "change"
         if self.reference is not None:
@@ -155,6 +159,7 @@ class FaultMonitor:
             "revert": self.revert.state_dict(),
             "reference": None if self.reference is None else self.reference.state_dict(),
             "detections": [dict(record) for record in self.detections],
+            "signals": [list(pair) for pair in self.signals],
             "reacting_from": -1 if self.reacting_from is None else self.reacting_from,
             "reacting_until": self.reacting_until,
         }
@@ -169,6 +174,8 @@ class FaultMonitor:
             self.reference = self._frozen_copy(retrieval)
             self.reference.load_state_dict(state["reference"])
         self.detections = [dict(record) for record in state["detections"]]
+        # Checkpoints written before the series was kept have none: it starts at the resume.
+        self.signals = [(int(step), float(value)) for step, value in state.get("signals", [])]
         start = int(state["reacting_from"])
         self.reacting_from = None if start < 0 else start
         self.reacting_until = int(state["reacting_until"])

@@ -157,3 +157,26 @@ class ChangeDetector:
         self._up, self._down = float(state["up"]), float(state["down"])
         self._up_start, self._down_start = int(state["up_start"]), int(state["down_start"])
         self._last_step = int(state["last_step"])
+
+
+
+def replay_changes(series: list[tuple[int, float]], settings: DetectorSettings,
+                   min_level: float = 0.0) -> list[Detection]:
+    """The rising-error detections the fault monitor's change test gives on a recorded (env step, error) series.
+
+    As FaultMonitor does, each detection re-arms a fresh detector. With `min_level` > 0 a detection
+    whose episode error is below it is dropped (the detector still re-arms): what the monitor would
+    report if a rise that leaves G's error below that level did not count as a change of the arm.
+    A run's series is its run JSON's `detector_signal` (bench/bench_detector.py replays those).
+    """
+    if isinstance(min_level, bool) or not (isinstance(min_level, (int, float)) and math.isfinite(min_level)
+                                           and min_level >= 0):
+        raise ValueError(f"min_level must be a finite number >= 0, got {min_level!r}")
+    detector, found = ChangeDetector(settings, "up"), []
+    for env_step, error in series:
+        detection = detector.update(error, env_step)
+        if detection is not None:
+            detector = ChangeDetector(settings, "up")
+            if detection.level >= min_level:
+                found.append(detection)
+    return found
