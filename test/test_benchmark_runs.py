@@ -173,3 +173,31 @@ def test_bad_run_specs_are_refused(changes, message):
     values = {**tiny_spec("winflownets").to_dict(), **changes}
     with pytest.raises(ValueError, match=message):
         RunSpec.from_dict(values)
+
+
+def test_a_stored_spec_without_a_probe_field_is_the_same_run_and_without_a_method_field_another():
+    spec = tiny_spec("winflownets")
+    stored = spec.to_dict()
+    assert spec.matches(stored)
+    without_probe = {**stored, "flownets_config": {k: v for k, v in stored["flownets_config"].items() if k != "flow_layer_norm"}}
+    assert spec.matches(without_probe)  # a probe added to the code later: at its default the method is the same
+    without_method_field = {**stored, "flownets_config": {k: v for k, v in stored["flownets_config"].items() if k != "flow_beta"}}
+    assert not spec.matches(without_method_field)
+    assert not spec.matches({**stored, "flownets_config": {**stored["flownets_config"], "flow_heads": 2}})
+    assert not spec.matches(None) and tiny_spec("sac").matches(tiny_spec("sac").to_dict())
+
+
+def test_a_checkpoint_from_before_a_probe_field_existed_resumes(tmp_path):
+    import json
+
+    spec = tiny_spec("winflownets").to_dict()
+    checkpoint_dir = tmp_path / "checkpoint"
+    with pytest.raises(Interrupt):
+        execute_run(spec, str(checkpoint_dir), checkpoint_interval_s=0.0, progress=interrupting_progress(4, []))
+    state_path = checkpoint_dir / "state.json"
+    state = json.loads(state_path.read_text())
+    del state["spec"]["flownets_config"]["flow_layer_norm"]  # as written by code from before that probe
+    state_path.write_text(json.dumps(state))
+    lines: list[str] = []
+    execute_run(spec, str(checkpoint_dir), checkpoint_interval_s=0.0, progress=lines.append)
+    assert any("resuming from its checkpoint at step 100" in line for line in lines), lines[:5]

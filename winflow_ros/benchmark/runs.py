@@ -124,7 +124,7 @@ class _Run:
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
             self.progress(f"[{self.spec.run_id}] ignoring unreadable checkpoint state {path}: {error}")
             return None
-        if not isinstance(state, dict) or state.get("schema") != _CHECKPOINT_SCHEMA or state.get("spec") != self.spec.to_dict():
+        if not isinstance(state, dict) or state.get("schema") != _CHECKPOINT_SCHEMA or not self.spec.matches(state.get("spec")):
             self.progress(f"[{self.spec.run_id}] ignoring checkpoint {path}: made for another spec")
             return None
         return state

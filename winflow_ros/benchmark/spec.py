@@ -127,6 +127,23 @@ class RunSpec:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def matches(self, stored: Any) -> bool:
+        """Whether a stored spec (a checkpoint's or a completed run's) is this run's.
+
+        A probe field (WINFlowNetsConfig.probe_fields) missing from the stored flownets_config counts at
+        its default: a probe's default leaves the method as it is, so a probe added to the code after a
+        run started neither restarts it on resume nor redoes it when complete. A missing method field
+        still makes it another run (a new method field may change what the method does).
+        """
+        if not isinstance(stored, dict):
+            return False
+        config = stored.get("flownets_config")
+        if isinstance(config, dict) and self.flownets_config is not None:
+            defaults = WINFlowNetsConfig().to_dict()
+            missing = {name: defaults[name] for name in WINFlowNetsConfig.probe_fields() if name not in config}
+            stored = {**stored, "flownets_config": {**config, **missing}}
+        return stored == self.to_dict()
+
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> RunSpec:
         known = {field.name for field in dataclasses.fields(cls)}

@@ -77,7 +77,7 @@ def pending_runs(specs: Sequence[RunSpec], store: ResultStore, log: Callable[[st
                 log(f"[sweep] redoing {spec.run_id}: {error}")
             todo.append(spec)
             continue
-        if stored.summary.get("spec") != spec.to_dict():
+        if not spec.matches(stored.summary.get("spec")):
             conflicts.append(f"{json_path}: {_spec_difference(stored.summary.get('spec') or {}, spec.to_dict())}")
         else:
             done.append(spec.run_id)
