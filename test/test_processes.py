@@ -63,15 +63,17 @@ def test_stop_process_group_stops_the_whole_group() -> None:
 
 
 def test_a_node_process_is_found_by_its_ros_domain_until_it_stops() -> None:
-    domain = "231"  # outside the 1..200 of the test modules
+    domain = "231"  # outside the 1..200 of the test modules; a user's run may share it, so only our pid is asserted
+    session = os.environ[TEST_SESSION_VARIABLE]
     sim = start_process_group([sys.executable, "-m", "sim_bridge.sim_node"], ros_env({"ROS_DOMAIN_ID": domain}))
     try:
-        wait_until(lambda: [pid for pid, _ in node_processes_on_domain(domain)] == [sim.pid], timeout=10,
+        wait_until(lambda: [pid for pid, _ in node_processes_on_domain(domain, session)] == [sim.pid], timeout=10,
                    what="the sim to be found on its domain")
-        assert node_processes_on_domain("232") == []
+        assert sim.pid in [pid for pid, _ in node_processes_on_domain(domain)]
+        assert sim.pid not in [pid for pid, _ in node_processes_on_domain("232")]
         # The leak check of conftest asks only for its own session's processes: a user's run is left alone.
-        assert [pid for pid, _ in node_processes_on_domain(domain, os.environ[TEST_SESSION_VARIABLE])] == [sim.pid]
         assert node_processes_on_domain(domain, "not-this-session") == []
     finally:
         stop_process_group(sim, timeout=10)
-    assert node_processes_on_domain(domain) == []
+    assert sim.pid not in [pid for pid, _ in node_processes_on_domain(domain)]
+    assert node_processes_on_domain(domain, session) == []
