@@ -83,11 +83,13 @@ class Rate:
     """
 
     def __init__(self) -> None:
-        self.wall, self.cpu, self.steps = time.perf_counter(), time.process_time(), 0
+        self._started_wall, self._started_cpu = time.perf_counter(), time.process_time()
+        self.wall = self.cpu = 0.0
 
     def stop(self, steps: int) -> Rate:
-        self.steps = steps
-        self.wall, self.cpu = steps / (time.perf_counter() - self.wall), steps / (time.process_time() - self.cpu)
+        """The rates of `steps` env steps since this Rate was made."""
+        self.wall = steps / (time.perf_counter() - self._started_wall)
+        self.cpu = steps / (time.process_time() - self._started_cpu)
         return self
 
     def __truediv__(self, other: Rate) -> tuple[float, float]:

@@ -227,8 +227,8 @@ class SimDriver:
         return self._latest_ns == before
 
     # -- services
-    def call(self, client, request, timeout: float = 10.0):
-        return call_service(client, request, self.spin, timeout)
+    def call(self, client, request, timeout: float = 10.0, resend_every: float | None = None):
+        return call_service(client, request, self.spin, timeout, resend_every)
 
     def reset(self, timeout: float = 10.0) -> tuple[dict, SimState]:
         """Call ~/reset; returns the JSON state it answered and the state it published."""
@@ -278,12 +278,13 @@ class SimDriver:
             for name, value in values.items()])
         return list(self.call(self._parameter_client(node_name, "set_parameters"), request).results)
 
-    def get_parameters(self, node_name: str, names: Sequence[str]) -> dict[str, object]:
+    def get_parameters(self, node_name: str, names: Sequence[str], timeout: float = 10.0,
+                       resend_every: float | None = None) -> dict[str, object]:
         from rcl_interfaces.srv import GetParameters
         from rclpy.parameter import parameter_value_to_python
 
         client = self._parameter_client(node_name, "get_parameters")
-        response = self.call(client, GetParameters.Request(names=list(names)))
+        response = self.call(client, GetParameters.Request(names=list(names)), timeout, resend_every)
         return {name: _plain(parameter_value_to_python(value)) for name, value in zip(names, response.values)}
 
     def next_diagnostics(self, timeout: float = 5.0) -> dict[str, str]:

@@ -82,17 +82,11 @@ def switch(graph, **values) -> dict:
     return matching()
 
 
-def parameters_after_a_restart(driver, node_name: str, names: list[str], attempts: int = 5) -> dict:
+def parameters_after_a_restart(driver, node_name: str, names: list[str]) -> dict:
     """A restarted node's parameters. The killed process's service can linger on the graph: a request sent
-    before the new one is matched reaches only the dead one and is never answered, so it is sent again."""
-    from winflow_common.graph import ServiceError
-
-    for _ in range(attempts - 1):
-        try:
-            return driver.get_parameters(node_name, names)
-        except ServiceError:
-            pass
-    return driver.get_parameters(node_name, names)
+    before the new one is matched reaches only the dead one and is never answered, so it is sent again
+    (every 10 s, 5 times at most)."""
+    return driver.get_parameters(node_name, names, timeout=50.0, resend_every=10.0)
 
 
 def sim_fault_parameters(driver) -> dict:

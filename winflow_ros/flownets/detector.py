@@ -159,7 +159,6 @@ class ChangeDetector:
         self._last_step = int(state["last_step"])
 
 
-
 def replay_changes(series: list[tuple[int, float]], settings: DetectorSettings,
                    min_level: float = 0.0) -> list[Detection]:
     """The rising-error detections the fault monitor's change test gives on a recorded (env step, error) series.
