@@ -19,7 +19,7 @@ from typing import Any
 import yaml
 
 from winflow_ros.analysis import metrics
-from winflow_ros.benchmark.report import ReportError, write_report
+from winflow_ros.benchmark.report import ReportError, check_report, write_report
 from winflow_ros.benchmark.results import ResultStore
 from winflow_ros.benchmark.spec import (
     CONDITIONS, DEFAULT_EVAL_EPISODES, DEFAULT_EVAL_SEED, FLOWNET_METHODS, METHODS, RunSpec, flownets_spec_config,
@@ -145,6 +145,9 @@ def sweep_parser() -> argparse.ArgumentParser:
 def report_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="benchmark report", description="Write DIR/report/ from DIR/runs/.")
     parser.add_argument("--out", required=True, type=Path, help="the sweep's output folder")
+    parser.add_argument("--check", action="store_true",
+                        help="redraw in a scratch copy and compare with DIR/report/report.md (exit 1 if they differ); "
+                             "DIR is not changed")
     _add_metric_options(parser)
     return parser
 
@@ -253,10 +256,18 @@ def report_main(argv: Sequence[str]) -> int:
     args = parser.parse_args(argv)
     settings = _settings(args, parser)
     try:
-        write_report(args.out, settings, _log)
+        if not args.check:
+            write_report(args.out, settings, _log)
+            return 0
+        difference = check_report(args.out, settings, _log)
     except ReportError as error:
         print(f"benchmark report: error: {error}", file=sys.stderr)
         return 2
+    if difference:
+        print("\n".join(difference))
+        print(f"benchmark report: {args.out}/report/report.md differs from what its runs/ give", file=sys.stderr)
+        return 1
+    print(f"[report] {args.out}/report/report.md is what its runs/ give")
     return 0
 
 

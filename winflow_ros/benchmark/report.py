@@ -20,6 +20,9 @@ fault conditions: env steps since the fault switch).
 """
 from __future__ import annotations
 
+import difflib
+import shutil
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -160,7 +163,9 @@ def write_report(out_dir: str | Path, settings: metrics.SampleEfficiencySettings
     report_dir.mkdir(parents=True, exist_ok=True)
     sections = [
         "# Benchmark report",
-        f"Runs: {sum(len(group.seeds) for group in groups.values())} completed runs in `{store.runs_dir}`.",
+        # Named relative to the results folder, so the line stays true when the folder is copied (docs/results/).
+        f"Runs: {sum(len(group.seeds) for group in groups.values())} completed runs in `runs/` of this results "
+        f"folder (`{store.out_dir.name}/`).",
         "Final performance: mean ± std of the last 20 evaluations of the seed-averaged curve, never the one "
         "at step 0 before training ('(last n)' where fewer exist; each evaluation: average dense return of "
         "10 deterministic episodes on fixed seeds). "
@@ -204,3 +209,22 @@ def write_report(out_dir: str | Path, settings: metrics.SampleEfficiencySettings
     atomic_write_text(path, "\n\n".join(sections) + "\n")
     log(f"[report] wrote {path}")
     return path
+
+
+def check_report(out_dir: str | Path, settings: metrics.SampleEfficiencySettings, log: Callable[[str], None]) -> list[str]:
+    """Redraw out_dir's report from its runs/ in a scratch copy and compare it with the committed report.md.
+
+    Returns the unified diff (empty: the committed tables are what the runs give); out_dir is not changed.
+    """
+    store = ResultStore(out_dir)
+    committed = store.report_dir / "report.md"
+    if not committed.is_file():
+        raise ReportError(f"no report to check: {committed} does not exist")
+    with tempfile.TemporaryDirectory() as scratch:
+        copy = Path(scratch) / store.out_dir.name  # the same folder name: the Runs line names it
+        if not store.runs_dir.is_dir():
+            raise ReportError(f"{committed} cannot be redrawn: {store.runs_dir} does not exist")
+        shutil.copytree(store.runs_dir, copy / "runs")
+        redrawn = write_report(copy, settings, log).read_text("utf-8")
+    return list(difflib.unified_diff(committed.read_text("utf-8").splitlines(), redrawn.splitlines(),
+                                     f"{committed} (committed)", "redrawn from runs/", lineterm=""))
