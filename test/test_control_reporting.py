@@ -63,7 +63,7 @@ def test_a_report_publishes_the_adaptation_then_the_phase_then_the_episode_recor
     reporter.report(outcome(agent, adaptation=adaptation))
     assert ports.events == ["adaptation", "phase", "episode"] and ports.phases == ["dual"]
     assert ports.warnings("fault monitor: change of the arm detected at env step 500 (began near 450; "
-                          "G error 0.05, baseline 0.002); reacting until env step 5500")
+                          "signal 0.05, baseline 0.002); reacting until env step 5500")
     assert ports.training_returns == [ports.records[0]["return"]]
 
 

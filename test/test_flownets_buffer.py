@@ -179,3 +179,18 @@ def test_nstep_continuation_stays_in_its_episode_and_stops_at_its_end_or_the_wri
         assert batch.bootstrap_terminal[row, 0] == (e < 2 and t + more + 1 == stored[e])
     assert set(episode.tolist()) == {0, 1, 2}
     assert buffer.sample_steps(8, np.random.default_rng(0)).future_reward is None  # one step: no continuation
+
+
+def test_spread_transitions_are_evenly_spaced_older_ones_and_take_no_random_draws():
+    buffer = EpisodeReplayBuffer(capacity=100, state_dim=1, action_dim=1)
+    for step in range(130):  # wraps: slots hold transitions 30..129
+        buffer.add(np.array([step], np.float32), np.zeros(1, np.float32), 0.0, np.array([step + 1], np.float32), 0.0,
+                   step % 10 == 9)
+        if step % 10 == 9:
+            buffer.close_episode()
+    obs, _, next_obs = buffer.spread_transitions(exclude_newest=10, count=5)
+    assert obs[:, 0].tolist() == [119, 97, 75, 52, 30]  # newest first, the newest 10 left out
+    assert (next_obs - obs == 1).all()
+    assert len(buffer.spread_transitions(exclude_newest=10, count=1000)[0]) == 90  # at most what there is
+    with pytest.raises(ValueError, match="older than the newest"):
+        buffer.spread_transitions(exclude_newest=100, count=5)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from winflow_ros.flownets.adaptation import FaultMonitor
-from winflow_ros.flownets.detector import ChangeDetector, DetectorSettings
+from winflow_ros.flownets.adaptation import FAMILIAR_RATIO, NEIGHBOURS, FaultMonitor, Neighbourhood, nearest
+from winflow_ros.flownets.detector import ChangeDetector, DetectorSettings, replay_changes
 from winflow_ros.flownets.networks import RetrievalNetwork
 
 SERIES = json.loads((Path(__file__).parent / "data" / "g_error_series.json").read_text())["series"]
@@ -145,8 +145,6 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
 
 
 def test_a_replay_finds_what_the_live_detector_found_and_min_level_drops_rises_of_tiny_errors():
-    from winflow_ros.flownets.detector import replay_changes
-
     rows = SERIES["seed0"]["rows"]
     series = [(env_step, error) for env_step, _, error in rows]
     live, detector = [], ChangeDetector(DetectorSettings(), "up")
@@ -162,3 +160,129 @@ def test_a_replay_finds_what_the_live_detector_found_and_min_level_drops_rises_o
     assert replay_changes(tiny, DetectorSettings(), min_level=0.01) == []
     with pytest.raises(ValueError, match="min_level"):
         replay_changes(tiny, DetectorSettings(), min_level=-1.0)
+
+
+def test_nearest_is_about_one_spacing_inside_the_data_large_outside_it_and_finds_the_neighbours():
+    rng = np.random.default_rng(0)
+    scale = np.array([1.0] * 6 + [10.0] * 6)  # velocities ten times wider than angles: standardised away
+    reference = rng.standard_normal((8192, 12)) * scale
+    inside, _ = nearest(reference, rng.standard_normal((200, 12)) * scale)
+    assert 0.8 < float(np.median(inside)) < 1.25 and float(np.mean(inside <= FAMILIAR_RATIO)) > 0.95
+    outside = rng.standard_normal((50, 12)) * scale
+    outside[:, 0] += 8.0  # one angle far outside what the data covers
+    assert float(nearest(reference, outside)[0].min()) > FAMILIAR_RATIO
+    copies, index = nearest(reference, reference[[5, 700]], count=NEIGHBOURS)
+    assert index.shape == (2, NEIGHBOURS) and list(index[:, 0]) == [5, 700] and float(copies.max()) < 1e-6
+
+
+def _episode_with_neighbours(retrieval: RetrievalNetwork, rng: np.random.Generator, fresh_noise: float,
+                             stored_noise: float, novel: int) -> tuple[tuple[torch.Tensor, ...], Neighbourhood]:
+    """50 fresh transitions with G's error about fresh_noise**2, each with NEIGHBOURS stored ones close to it in
+    G's input whose error is about stored_noise**2; the first `novel` fresh ones lie outside G's data."""
+    parent, action, next_obs = _transitions(retrieval, rng, fresh_noise)
+    near_next = next_obs[:, None, :] + 0.01 * torch.from_numpy(rng.standard_normal((50, NEIGHBOURS, 10)).astype(np.float32))
+    near_action = action[:, None, :].expand(50, NEIGHBOURS, 2).clone()
+    with torch.no_grad():
+        near_parent = retrieval(near_next, near_action) + stored_noise * torch.from_numpy(
+            rng.standard_normal((50, NEIGHBOURS, 10)).astype(np.float32))
+    novelty = np.where(np.arange(50) < novel, 5.0, 0.5)
+    return (parent, action, next_obs), Neighbourhood(novelty, near_parent, near_action, near_next)
+
+
+def test_the_local_signal_ignores_new_states_and_faster_motion_and_finds_a_changed_arm():
+    torch.manual_seed(0)
+    retrieval = RetrievalNetwork(10, 2, 16, 2)
+    found = {}
+    # (fresh noise, stored neighbours' noise, novel transitions of 50, episodes): intact; the policy reaching
+    # states G has not seen (15 of 50, error 100-fold there); faster motion, where G's error is higher on the
+    # fresh transitions and on the stored ones beside them alike; then the arm changes (fresh error only).
+    phases = ((0.05, 0.05, 0, 60), (0.05, 0.05, 15, 60), (0.15, 0.15, 0, 60), (0.5, 0.15, 0, 40))
+    for signal in ("episode", "familiar", "local"):
+        rng = np.random.default_rng(1)
+        monitor, step, found[signal] = FaultMonitor(DetectorSettings()), 0, []
+        for fresh_noise, stored_noise, novel, episodes in phases:
+            for _ in range(episodes):
+                step += 50
+                transitions, hood = _episode_with_neighbours(retrieval, rng, fresh_noise, stored_noise, novel)
+                if novel:  # far from G's data its error is larger
+                    transitions[0][:novel] += 0.5 * torch.randn(novel, 10)
+                record = monitor.observe_episode(retrieval, *transitions, step, 0, hood, signal=signal, min_share=0.2)
+                if record is not None:
+                    found[signal].append(record["env_step"])
+        step_, error, familiar_error, share, local_ratio, local_all_ratio = monitor.signals[70]  # with novel states
+        assert share == pytest.approx(0.7) and familiar_error < error and 0.7 < local_ratio < 1.4
+        assert local_all_ratio > 4.0  # over every transition the new states count: it cannot tell them apart
+        assert 0.7 < monitor.signals[150][4] < 1.4 and monitor.signals[-1][4] > 4.0 and monitor.signals[-1][5] > 4.0
+    assert any(3_000 < at <= 6_000 for at in found["episode"])  # the new states raise the episode's error
+    assert [at for at in found["familiar"] if at <= 6_000] == []  # not the familiar transitions'
+    assert any(6_000 < at <= 9_000 for at in found["familiar"])  # faster motion does
+    assert [at for at in found["local"] if at <= 9_000] == []  # not against the neighbours' error
+    assert any(9_000 < at <= 9_500 for at in found["local"])  # the changed arm does, within 500 steps
+
+
+def test_a_rise_below_min_level_rearms_the_change_test_without_a_detection():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(2)
+    retrieval = RetrievalNetwork(10, 2, 16, 2)
+    found = {}
+    for min_level in (0.0, 0.05):
+        monitor, step = FaultMonitor(DetectorSettings()), 0
+        for noise, episodes in ((0.01, 60), (0.05, 60)):  # error 1e-4, then 25-fold: still 0.0025
+            for _ in range(episodes):
+                step += 50
+                monitor.observe_episode(retrieval, *_transitions(retrieval, rng, noise), step, 0, min_level=min_level)
+        found[min_level] = monitor.detections
+    assert len(found[0.0]) == 1 and found[0.0][0]["level"] < 0.05
+    assert found[0.05] == [] and monitor.reference is None
+
+
+LOCAL25K = Path(__file__).resolve().parents[1] / "docs" / "results" / "local25k"
+
+
+def test_replaying_a_committed_run_gives_the_live_monitors_detections():
+    """docs/results/local25k ran with the local signal live (share >= 0.3, no ratio floor, spread floor 0.05),
+    where every detection was a change: bench_detector's replay of the recorded series must find exactly those."""
+    import sys
+
+    sys.path.insert(0, str(LOCAL25K.parents[2] / "bench"))
+    from bench_detector import load
+
+    series = load([str(LOCAL25K)])
+    settings = DetectorSettings(min_spread=0.05)  # the spread floor when that run was made
+    assert len(series) == 6 and len({entry.normal_phase for entry in series}) == 3
+    for entry in series:
+        run = json.loads((LOCAL25K / "runs" / f"{entry.name}.json").read_text("utf-8"))
+        live = [(record["env_step"], record["change_step"]) for record in run["detections"]]
+        replayed = replay_changes(entry.points("local", 0.3), settings)
+        assert live and [(d.env_step, d.change_step) for d in replayed] == live
+        # the floor drops only rises none of whose episodes since the change point reaches a ratio of 4
+        floored = [d.env_step for d in replay_changes(entry.points("local", 0.3), settings, min_level=4.0)]
+        assert floored == [d.env_step for d in replayed if d.peak_level >= 4.0]
+
+
+def test_the_monitor_takes_the_ratio_floor_from_the_config_for_the_ratio_signals_only():
+    """FaultMonitor.test_episode on a real buffer: G's error jumps 100-fold on fresh episodes (the arm changed,
+    the stored data did not); detector_min_ratio above any ratio suppresses the local detection, and does
+    not touch the whole-episode signal."""
+    from winflow_ros.flownets import WINFlowNetsConfig
+    from winflow_ros.flownets.buffer import EpisodeReplayBuffer
+
+    torch.manual_seed(0)
+    retrieval = RetrievalNetwork(10, 2, 16, 2)
+    found = {}
+    for signal, min_ratio in (("local", 0.0), ("local", 1e6), ("episode", 1e6)):
+        rng = np.random.default_rng(3)
+        config = WINFlowNetsConfig(detector_signal=signal, detector_min_ratio=min_ratio, reaction=False)
+        buffer, monitor, step = EpisodeReplayBuffer(20_000, 10, 2), FaultMonitor(DetectorSettings()), 0
+        for noise, episodes in ((0.02, 80), (0.2, 30)):
+            for _ in range(episodes):
+                parent, action, next_obs = _transitions(retrieval, rng, noise)
+                for index in range(50):
+                    buffer.add(parent[index].numpy(), action[index].numpy(), 0.0, next_obs[index].numpy(), 0.0, index == 49)
+                step += 50
+                monitor.test_episode(retrieval, buffer, 50, step, config, "ieee")
+        found[signal, min_ratio] = [record["env_step"] for record in monitor.detections]
+        assert monitor.signals[80][4] > 10.0  # the first changed episode: its error against the stored neighbours'
+    assert found["local", 0.0] and 4_000 < found["local", 0.0][0] <= 4_500
+    assert found["local", 1e6] == []
+    assert found["episode", 1e6] and 4_000 < found["episode", 1e6][0] <= 4_500

@@ -201,7 +201,7 @@ class AdaptationRecord:
     kind: str
     env_step: int
     change_step: int
-    signal: float  # G's error on the episode that passed the threshold
+    signal: float  # the watched signal (the policy's detector_signal) of the episode that passed the threshold
     baseline: float  # the detector's baseline level of its signal before the change
     statistic: float  # the CUSUM statistic, in spreads
     reacting_until: int

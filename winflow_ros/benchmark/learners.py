@@ -117,9 +117,10 @@ class FlowNetsLearner:
         """The agent's fault detections (adaptation.FaultMonitor records; env_step is the run's env step)."""
         return [dict(record) for record in self.agent.detections]
 
-    def detector_signal(self) -> list[list[float]]:
-        """[env step, G's error] of every episode the fault monitor tested (the signal its CUSUM saw)."""
-        return [[step, value] for step, value in self.agent.monitor.signals]
+    def detector_signal(self) -> list[list[float | None]]:
+        """[env step, G's error, its error on the familiar transitions, their share, the local ratio] of every
+        episode the fault monitor tested (adaptation.FaultMonitor.signals)."""
+        return [list(entry) for entry in self.agent.monitor.signals]
 
     def extra_counters(self) -> dict[str, Any]:
         """Also the sampled return: mean dense return of the last SAMPLED_EPISODES dual-phase training
@@ -320,7 +321,7 @@ class Learner(Protocol):
 
     def detections(self) -> list[dict[str, Any]] | None: ...
 
-    def detector_signal(self) -> list[list[float]] | None: ...
+    def detector_signal(self) -> list[list[float | None]] | None: ...
 
 
 def learner_class(method: str) -> type[FlowNetsLearner] | type[SB3Learner]:

@@ -97,7 +97,7 @@ class Reporter:
         reaction = (f"reacting until env step {record.reacting_until}" if record.reacting_until > record.env_step
                     else "reaction off")
         self._ports.log("warning", f"fault monitor: {record.kind} of the arm detected at env step {record.env_step} "
-                        f"(began near {record.change_step}; G error {record.signal:.4g}, baseline "
+                        f"(began near {record.change_step}; signal {record.signal:.4g}, baseline "
                         f"{record.baseline:.4g}); {reaction}")
 
     def _log_progress(self, record: EpisodeRecord) -> None:

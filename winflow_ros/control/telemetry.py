@@ -123,7 +123,7 @@ class RunTelemetry(ScalarBoard):
     def adaptation(self, record: AdaptationRecord) -> None:
         self.detection_event(record.env_step, record.kind,
                              f"{record.kind} detected at env step {record.env_step} (began near "
-                             f"{record.change_step}; G error {record.signal:.4g}, baseline {record.baseline:.4g})")
+                             f"{record.change_step}; signal {record.signal:.4g}, baseline {record.baseline:.4g})")
 
     def close(self) -> None:
         self._end_round()

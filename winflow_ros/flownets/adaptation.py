@@ -9,6 +9,18 @@ Only a rise of the current error counts: a falling current error is G learning (
 after a change), which is not a change of the arm; the frozen copy does not learn, so its error
 falls only when the arm comes back.
 
+Where G has data: for each transition of the fresh episode the monitor finds the stored transitions
+nearest to it in G's input (s', a) (standardised; adaptation.neighbourhood). A transition within
+FAMILIAR_RATIO of the stored data's own nearest-neighbour spacing is familiar; a policy moving into
+states G has never seen raises G's error there without any fault, so the tests can leave those out.
+The local signal compares, on the familiar transitions, G's error on the fresh ones with its error on
+their stored neighbours: about the same on an unchanged arm, however fast the arm moves or however
+exact G has become, and higher where the arm no longer does what it did there; local_all makes the
+same comparison over every transition (a joint held at a new limit puts the arm in states a little
+outside G's data, where only that fault shows). Which signal the tests watch is `detector_signal`
+(a rise of a ratio counts from `detector_min_ratio`); every tested episode's values of all of them
+are recorded (`signals`, docs/learning.md, "Adapting to faults").
+
 Reaction (the `reaction` switch on): for `adapt_steps` env steps after a detection F's batches draw
 `adapt_recent_fraction` of their transitions from those since the estimated change point (the
 buffer keeps the older ones: what still holds, such as the target geometry and unaffected joints,
@@ -27,6 +39,7 @@ import copy
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
@@ -48,9 +61,123 @@ class BatchPlan:
     flow_updates: int
 
 
+REFERENCE_SIZE = 8192   # stored transitions, evenly spaced, that stand for G's training data
+SPACING_PROBES = 256    # of them, whose nearest neighbours among the rest give the data's own spacing
+FAMILIAR_RATIO = 2.0    # a transition is familiar within this many spacings of the nearest stored one
+SHARE_TESTED = ("familiar", "local")  # signals of the familiar transitions only: skipped below min_share
+RATIO_SIGNALS = ("local", "local_all")  # about 1 on an unchanged arm, whatever G's accuracy: detector_min_ratio applies
+NEIGHBOURS = 4          # stored neighbours per fresh transition whose error G's error there is compared with
+_ERROR_FLOOR = 1e-6     # keeps the local ratio finite where G's error is zero
+
+
+# (env step, G's error, its error on the familiar transitions, their share, the local ratio on them and on all)
+SignalRecord = tuple[int, float, float | None, float | None, float | None, float | None]
+
+
+@dataclass(frozen=True)
+class Neighbourhood:
+    """Where a fresh episode lies in G's stored data: each transition's novelty and its nearest stored ones."""
+
+    novelty: np.ndarray                     # (n,) distance to the nearest stored input, in spacings
+    obs: torch.Tensor                       # (n, NEIGHBOURS, S) the neighbours' parents s
+    action: torch.Tensor                    # (n, NEIGHBOURS, A)
+    next_obs: torch.Tensor                  # (n, NEIGHBOURS, S)
+
+    @property
+    def familiar(self) -> torch.Tensor:
+        return torch.from_numpy(self.novelty <= FAMILIAR_RATIO)
+
+
+def nearest(reference_input: np.ndarray, episode_input: np.ndarray, count: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(each episode input's distance to its nearest reference input, in units of the reference's own median
+    nearest-neighbour spacing: about 1 for an input drawn from the same distribution; the indices (n, count)
+    of its count nearest reference inputs).
+
+    Inputs are G's (s', a) rows; every dimension is standardised by the reference's spread first, so
+    joint velocities do not outweigh angles.
+    """
+    reference = torch.from_numpy(np.ascontiguousarray(reference_input, dtype=np.float64))
+    episode = torch.from_numpy(np.ascontiguousarray(episode_input, dtype=np.float64))
+    centre, spread = reference.mean(dim=0), reference.std(dim=0).clamp_min(1e-6)
+    reference, episode = (reference - centre) / spread, (episode - centre) / spread
+    probes = torch.from_numpy(np.unique(np.linspace(0, len(reference) - 1, min(SPACING_PROBES, len(reference)))
+                                        .round().astype(np.int64)))
+    to_rest = torch.cdist(reference[probes], reference)
+    to_rest[torch.arange(len(probes)), probes] = float("inf")  # a probe is not its own neighbour
+    spacing = float(to_rest.min(dim=1).values.median().clamp_min(1e-9))
+    distance, index = torch.cdist(episode, reference).topk(min(count, len(reference)), dim=1, largest=False)
+    return (distance[:, 0] / spacing).numpy(), index.numpy()
+
+
+def neighbourhood(stored: tuple[np.ndarray, np.ndarray, np.ndarray], action: np.ndarray,
+                  next_obs: np.ndarray) -> Neighbourhood:
+    """Where the transitions (·, action, next_obs) lie among the stored (obs, action, next_obs)."""
+    old_obs, old_action, old_next_obs = stored
+    distance, index = nearest(np.concatenate([old_next_obs, old_action], axis=1),
+                              np.concatenate([next_obs, action], axis=1), NEIGHBOURS)
+    return Neighbourhood(distance, torch.from_numpy(old_obs[index]), torch.from_numpy(old_action[index]),
+                         torch.from_numpy(old_next_obs[index]))
+
+
+def newest_episode_neighbourhood(buffer: EpisodeReplayBuffer, episode_length: int) -> Neighbourhood | None:
+    """The neighbourhood of the newest episode among the buffer's older transitions (None: too few yet)."""
+    if buffer.size - episode_length < SPACING_PROBES:
+        return None
+    _, action, next_obs = buffer.last_transitions(episode_length)
+    return neighbourhood(buffer.spread_transitions(episode_length, REFERENCE_SIZE), action, next_obs)
+
+
+@dataclass(frozen=True)
+class EpisodeSignals:
+    """One network's signals on one fresh episode (None where the neighbourhood is unknown or nothing is familiar)."""
+
+    error: float                    # G's mean squared parent error on the whole episode
+    familiar_error: float | None    # the same on its familiar transitions
+    familiar_share: float | None
+    local_ratio: float | None       # on the familiar transitions: sum of G's errors / sum of its neighbours' mean errors
+    local_all_ratio: float | None   # the same over every transition of the episode
+
+    def value(self, signal: str) -> float | None:
+        return {"episode": self.error, "familiar": self.familiar_error, "local": self.local_ratio,
+                "local_all": self.local_all_ratio}[signal]
+
+    def as_record(self, env_step: int) -> SignalRecord:
+        return env_step, self.error, self.familiar_error, self.familiar_share, self.local_ratio, self.local_all_ratio
+
+
+def _transition_errors(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor,
+                       next_obs: torch.Tensor) -> torch.Tensor:
+    """G's squared parent error of each transition (mean over the state's dimensions), over any leading shape."""
+    return (retrieval(next_obs, action) - obs).pow(2).mean(dim=-1)
+
+
+def episode_signals(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
+                    hood: Neighbourhood | None) -> EpisodeSignals:
+    """G's signals on a fresh episode's transitions (no gradient)."""
+    with torch.no_grad():
+        error = float(retrieval_loss(retrieval, obs, action, next_obs))
+        if hood is None:
+            return EpisodeSignals(error, None, None, None, None)
+        fresh = _transition_errors(retrieval, obs, action, next_obs)
+        stored = _transition_errors(retrieval, hood.obs, hood.action, hood.next_obs).mean(dim=1)
+        familiar = hood.familiar
+        share = float(familiar.float().mean())
+        all_ratio = _ratio(fresh, stored)
+        if not bool(familiar.any()):
+            return EpisodeSignals(error, None, share, None, all_ratio)
+        return EpisodeSignals(error, float(fresh[familiar].mean()), share, _ratio(fresh[familiar], stored[familiar]),
+                              all_ratio)
+
+
+def _ratio(fresh: torch.Tensor, stored: torch.Tensor) -> float:
+    """G's summed error on fresh transitions against its summed error on their stored neighbours."""
+    return (float(fresh.sum()) + _ERROR_FLOOR) / (float(stored.sum()) + _ERROR_FLOOR)
+
+
 def detector_settings(config: Any) -> DetectorSettings:
     """The CUSUM's constants from a WINFlowNetsConfig."""
-    return DetectorSettings(threshold=config.detector_threshold, drift=config.detector_drift)
+    return DetectorSettings(threshold=config.detector_threshold, drift=config.detector_drift,
+                            min_spread=config.detector_min_spread)
 
 
 class FaultMonitor:
@@ -66,45 +193,54 @@ class FaultMonitor:
         self.revert = ChangeDetector(settings, "down")
         self.reference: RetrievalNetwork | None = None  # G as it was at the last change
         self.detections: list[dict[str, Any]] = []
-        # (env step, G's error) of every tested episode: the series a run's detector saw, so other
+        # EpisodeSignals.as_record() of every tested episode: the series a run's detector saw, so other
         # detector settings can be replayed on it offline (bench/bench_detector.py).
-        self.signals: list[tuple[int, float]] = []
+        self.signals: list[SignalRecord] = []
         self.reacting_from: int | None = None  # change point of the detection being reacted to
         self.reacting_until = 0                # env step the reaction ends at
-
-    @staticmethod
-    def retrieval_error(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor,
-                        next_obs: torch.Tensor) -> float:
-        """G's mean squared parent error on these transitions (no gradient)."""
-        with torch.no_grad():
-            return float(retrieval_loss(retrieval, obs, action, next_obs))
 
     def test_episode(self, retrieval: RetrievalNetwork, buffer: EpisodeReplayBuffer, episode_length: int,
                      env_step: int, config: Any, precision: str) -> dict[str, Any] | None:
         """Test the episode just closed in buffer (not yet trained on); the detection record when a test fires."""
         obs, action, next_obs = buffer.last_transitions(episode_length)
+        hood = newest_episode_neighbourhood(buffer, episode_length)
         with matmul_precision(precision):
             return self.observe_episode(
                 retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs),
-                env_step, config.adapt_steps if config.reaction else 0,
+                env_step, config.adapt_steps if config.reaction else 0, hood,
+                signal=config.detector_signal, min_share=config.detector_min_share,
+                min_level=config.detector_min_ratio if config.detector_signal in RATIO_SIGNALS else 0.0,
             )
 
     def observe_episode(
         self, retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
-        env_step: int, react_for: int,
+        env_step: int, react_for: int, hood: Neighbourhood | None = None, *,
+        signal: str = "episode", min_share: float = 0.0, min_level: float = 0.0,
     ) -> dict[str, Any] | None:
         """Test one episode's transitions (before G trains on them); the detection record when a test fires.
 
-        react_for: env steps of reaction to start on a detection (0: detect only).
+        react_for: env steps of reaction to start on a detection (0: detect only). hood: where the episode
+        lies in G's older data (None: not known; only the whole-episode error is recorded). signal: what
+        the tests watch (EpisodeSignals.value); with "familiar" or "local" an episode with fewer than
+        min_share of its transitions familiar is not tested. A rise none of whose episodes since the change
+        point reaches min_level re-arms the change test without counting as a change.
         """
-        current = self.retrieval_error(retrieval, obs, action, next_obs)
-        self.signals.append((env_step, current))
+        current = episode_signals(retrieval, obs, action, next_obs, hood)
+        self.signals.append(current.as_record(env_step))
+        tested = current.value(signal)
+        if tested is None or (signal in SHARE_TESTED and (current.familiar_share or 0.0) < min_share):
+            return None
         detection: Detection | None = None
         kind = "change"
         if self.reference is not None:
-            detection = self.revert.update(self.retrieval_error(self.reference, obs, action, next_obs), env_step)
+            before = episode_signals(self.reference, obs, action, next_obs, hood).value(signal)
+            detection = self.revert.update(before, env_step) if before is not None else None
             kind = "revert"
-        changed = self.change.update(current, env_step)
+        changed = self.change.update(tested, env_step)
+        if changed is not None and changed.peak_level < min_level:
+            # No episode since the change point came near a changed arm's level (a ratio that only climbs
+            # back towards 1): the test starts again, nothing else happens.
+            self.change, changed = ChangeDetector(self.change.settings, "up"), None
         if detection is None:
             detection, kind = changed, "change"
         if detection is None:
@@ -114,7 +250,7 @@ class FaultMonitor:
         settings = self.change.settings
         self.change, self.revert = ChangeDetector(settings, "up"), ChangeDetector(settings, "down")
         self.reference = None if kind == "revert" else self._frozen_copy(retrieval)
-        record = {"kind": kind, "signal": current, **detection.to_dict()}
+        record = {"kind": kind, "signal": tested, **detection.to_dict()}
         self.detections.append(record)
         if react_for > 0:
             self.reacting_from = detection.change_step
@@ -174,8 +310,16 @@ class FaultMonitor:
             self.reference = self._frozen_copy(retrieval)
             self.reference.load_state_dict(state["reference"])
         self.detections = [dict(record) for record in state["detections"]]
-        # Checkpoints written before the series was kept have none: it starts at the resume.
-        self.signals = [(int(step), float(value)) for step, value in state.get("signals", [])]
+        # Checkpoints written before the series was kept have none (it starts at the resume), and
+        # older ones have shorter records.
+        self.signals = [_signal_entry(*entry) for entry in state.get("signals", [])]
         start = int(state["reacting_from"])
         self.reacting_from = None if start < 0 else start
         self.reacting_until = int(state["reacting_until"])
+
+
+def _signal_entry(env_step: int, error: float, *optional: float | None) -> SignalRecord:
+    """A signals record from a checkpoint; older ones lack the familiar error, its share and the local ratios."""
+    values = (list(optional) + [None] * 4)[:4]
+    return EpisodeSignals(float(error), *(None if value is None else float(value) for value in values)
+                          ).as_record(int(env_step))

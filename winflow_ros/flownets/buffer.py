@@ -143,6 +143,16 @@ class EpisodeReplayBuffer:
         index = (self._next - count + np.arange(count)) % self.capacity
         return self.obs[index], self.action[index], self.next_obs[index]
 
+    def spread_transitions(self, exclude_newest: int, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(obs, action, next_obs) of up to count transitions evenly spaced over those older than the newest
+        exclude_newest (no random draws: the training streams stay as they are); newest first."""
+        older = self._filled - exclude_newest
+        if exclude_newest < 0 or older < 1 or count < 1:
+            raise ValueError(f"no transitions older than the newest {exclude_newest} of {self._filled} to take {count} of")
+        position = np.unique(np.linspace(0, older - 1, min(count, older)).round().astype(np.int64))
+        index = (self._next - exclude_newest - 1 - position) % self.capacity
+        return self.obs[index], self.action[index], self.next_obs[index]
+
     def sample_transitions(
         self, count: int, rng: np.random.Generator, recent: int = 0, recent_count: int = 0
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -46,7 +46,10 @@ class DetectorSettings:
     z_clip: float = 3.0          # one episode moves a statistic by at most z_clip - drift
     window: int = 30             # episodes whose median and spread are the baseline
     gap: int = 10                # newest episodes kept out of the baseline: a change has that long to accumulate
-    min_spread: float = 0.05     # floor of the spread (log units): a flat signal is not infinitely sensitive
+    # Floor of the spread (log units): a flat signal is not infinitely sensitive. 0.3 is the smallest spread of
+    # an unchanged arm's episodes seen on frozen agents (the local ratio: 0.30-0.42 by seed; G's error 0.6-1.1);
+    # the 30-episode window's MAD falls below it by chance late in training (docs/learning.md).
+    min_spread: float = 0.3
 
     def __post_init__(self) -> None:
         for name in ("threshold", "drift", "z_clip", "min_spread"):
@@ -71,6 +74,7 @@ class Detection:
     statistic: float
     baseline: float         # the signal's baseline level before the change (not logged)
     level: float            # the signal in the episode that passed the threshold
+    peak_level: float       # the largest signal of the episodes from the change point to the detection
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -92,6 +96,9 @@ class ChangeDetector:
         self._down = 0.0
         self._up_start = 0
         self._down_start = 0
+        # log signals of the episodes since each statistic last left zero (the excursion being tested)
+        self._up_excursion: list[float] = []
+        self._down_excursion: list[float] = []
         self._last_step = 0
 
     @property
@@ -133,22 +140,28 @@ class ChangeDetector:
             if self._up == 0.0:
                 self._up_start = previous_step
             self._up = max(0.0, self._up + z - settings.drift)
+            _follow(self._up_excursion, self._up, value)
         if self.direction != "up":
             if self._down == 0.0:
                 self._down_start = previous_step
             self._down = max(0.0, self._down - z - settings.drift)
-        for direction, statistic, start in (("up", self._up, self._up_start), ("down", self._down, self._down_start)):
+            _follow(self._down_excursion, self._down, value)
+        for direction, statistic, start, excursion in (("up", self._up, self._up_start, self._up_excursion),
+                                                       ("down", self._down, self._down_start, self._down_excursion)):
             if statistic > settings.threshold:
-                detection = Detection(env_step, direction, start, statistic, math.exp(centre), signal)
+                detection = Detection(env_step, direction, start, statistic, math.exp(centre), signal,
+                                      math.exp(max(excursion)))
                 self._history.clear()
                 self._up = self._down = 0.0
+                self._up_excursion, self._down_excursion = [], []
                 return detection
         return None
 
     def state_dict(self) -> dict[str, Any]:
         return {
             "history": list(self._history), "up": self._up, "down": self._down, "up_start": self._up_start,
-            "down_start": self._down_start, "last_step": self._last_step,
+            "down_start": self._down_start, "up_excursion": list(self._up_excursion),
+            "down_excursion": list(self._down_excursion), "last_step": self._last_step,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -156,7 +169,18 @@ class ChangeDetector:
         self._history.extend(float(value) for value in state["history"])
         self._up, self._down = float(state["up"]), float(state["down"])
         self._up_start, self._down_start = int(state["up_start"]), int(state["down_start"])
+        # Checkpoints written before the excursions were kept: the running one starts again from here.
+        self._up_excursion = [float(value) for value in state.get("up_excursion", [])]
+        self._down_excursion = [float(value) for value in state.get("down_excursion", [])]
         self._last_step = int(state["last_step"])
+
+
+def _follow(excursion: list[float], statistic: float, value: float) -> None:
+    """Keep excursion the log signals of the episodes since the statistic last left zero."""
+    if statistic > 0.0:
+        excursion.append(value)
+    else:
+        excursion.clear()
 
 
 def replay_changes(series: list[tuple[int, float]], settings: DetectorSettings,
@@ -164,8 +188,8 @@ def replay_changes(series: list[tuple[int, float]], settings: DetectorSettings,
     """The rising-error detections the fault monitor's change test gives on a recorded (env step, error) series.
 
     As FaultMonitor does, each detection re-arms a fresh detector. With `min_level` > 0 a detection
-    whose episode error is below it is dropped (the detector still re-arms): what the monitor would
-    report if a rise that leaves G's error below that level did not count as a change of the arm.
+    whose peak level (the largest signal from the change point to the detection) is below it is
+    dropped (the detector still re-arms): what the monitor reports with that floor.
     A run's series is its run JSON's `detector_signal` (bench/bench_detector.py replays those).
     """
     if isinstance(min_level, bool) or not (isinstance(min_level, (int, float)) and math.isfinite(min_level)
@@ -176,6 +200,6 @@ def replay_changes(series: list[tuple[int, float]], settings: DetectorSettings,
         detection = detector.update(error, env_step)
         if detection is not None:
             detector = ChangeDetector(settings, "up")
-            if detection.level >= min_level:
+            if detection.peak_level >= min_level:
                 found.append(detection)
     return found
