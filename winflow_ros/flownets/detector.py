@@ -96,9 +96,9 @@ class ChangeDetector:
         self._down = 0.0
         self._up_start = 0
         self._down_start = 0
-        # log signals of the episodes since each statistic last left zero (the excursion being tested)
-        self._up_excursion: list[float] = []
-        self._down_excursion: list[float] = []
+        # the largest log signal of the episodes since each statistic last left zero (the excursion tested)
+        self._up_peak = -math.inf
+        self._down_peak = -math.inf
         self._last_step = 0
 
     @property
@@ -140,28 +140,27 @@ class ChangeDetector:
             if self._up == 0.0:
                 self._up_start = previous_step
             self._up = max(0.0, self._up + z - settings.drift)
-            _follow(self._up_excursion, self._up, value)
+            self._up_peak = max(self._up_peak, value) if self._up > 0.0 else -math.inf
         if self.direction != "up":
             if self._down == 0.0:
                 self._down_start = previous_step
             self._down = max(0.0, self._down - z - settings.drift)
-            _follow(self._down_excursion, self._down, value)
-        for direction, statistic, start, excursion in (("up", self._up, self._up_start, self._up_excursion),
-                                                       ("down", self._down, self._down_start, self._down_excursion)):
+            self._down_peak = max(self._down_peak, value) if self._down > 0.0 else -math.inf
+        for direction, statistic, start, peak in (("up", self._up, self._up_start, self._up_peak),
+                                                  ("down", self._down, self._down_start, self._down_peak)):
             if statistic > settings.threshold:
-                detection = Detection(env_step, direction, start, statistic, math.exp(centre), signal,
-                                      math.exp(max(excursion)))
+                detection = Detection(env_step, direction, start, statistic, math.exp(centre), signal, math.exp(peak))
                 self._history.clear()
                 self._up = self._down = 0.0
-                self._up_excursion, self._down_excursion = [], []
+                self._up_peak = self._down_peak = -math.inf
                 return detection
         return None
 
     def state_dict(self) -> dict[str, Any]:
         return {
             "history": list(self._history), "up": self._up, "down": self._down, "up_start": self._up_start,
-            "down_start": self._down_start, "up_excursion": list(self._up_excursion),
-            "down_excursion": list(self._down_excursion), "last_step": self._last_step,
+            "down_start": self._down_start, "up_peak": self._up_peak, "down_peak": self._down_peak,
+            "last_step": self._last_step,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -169,18 +168,10 @@ class ChangeDetector:
         self._history.extend(float(value) for value in state["history"])
         self._up, self._down = float(state["up"]), float(state["down"])
         self._up_start, self._down_start = int(state["up_start"]), int(state["down_start"])
-        # Checkpoints written before the excursions were kept: the running one starts again from here.
-        self._up_excursion = [float(value) for value in state.get("up_excursion", [])]
-        self._down_excursion = [float(value) for value in state.get("down_excursion", [])]
+        # Checkpoints written before the peaks were kept: the running excursion's peak starts again from here.
+        self._up_peak = float(state.get("up_peak", -math.inf))
+        self._down_peak = float(state.get("down_peak", -math.inf))
         self._last_step = int(state["last_step"])
-
-
-def _follow(excursion: list[float], statistic: float, value: float) -> None:
-    """Keep excursion the log signals of the episodes since the statistic last left zero."""
-    if statistic > 0.0:
-        excursion.append(value)
-    else:
-        excursion.clear()
 
 
 def replay_changes(series: list[tuple[int, float]], settings: DetectorSettings,
