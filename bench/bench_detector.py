@@ -29,33 +29,26 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from winflow_ros.flownets.adaptation import SHARE_TESTED, SignalRecord  # noqa: E402
+from winflow_ros.flownets.adaptation import SHARE_TESTED, EpisodeSignals  # noqa: E402
+from winflow_ros.flownets.config import DETECTOR_SIGNALS  # noqa: E402
 from winflow_ros.flownets.detector import DetectorSettings, replay_changes  # noqa: E402
-
-
-SIGNAL_COLUMNS = {"familiar": 2, "local": 4, "local_all": 5}  # the column of each signal in a detector_signal row
 
 
 @dataclass(frozen=True)
 class Series:
     """One run's tested episodes and its first fault switch (None: the arm stayed intact).
 
-    rows: adaptation.SignalRecord (env step, G's error, its error on the familiar transitions, their share,
-    the local ratio on them and on every transition; None where a run did not record it).
+    rows: (env step, the signals the monitor recorded for that episode; None where a run did not record one).
     """
 
     name: str
-    rows: list[SignalRecord]
+    rows: list[tuple[int, EpisodeSignals]]
     switch: int | None
     normal_phase: str  # the runs of one sweep and seed share their normal phase: its false alarms count once
 
     def points(self, signal: str, min_share: float) -> list[tuple[int, float]]:
-        """The (env step, value) series the change test sees for this signal (FaultMonitor.observe_episode)."""
-        if signal == "episode":
-            return [(step, error) for step, error, *_ in self.rows]
-        column = SIGNAL_COLUMNS[signal]
-        return [(row[0], row[column]) for row in self.rows if row[column] is not None
-                and (signal not in SHARE_TESTED or (row[3] is not None and row[3] >= min_share))]
+        """The (env step, value) series the change test sees for this signal (EpisodeSignals.tested, as the monitor)."""
+        return [(step, value) for step, signals in self.rows if (value := signals.tested(signal, min_share)) is not None]
 
 
 def run_json_series(path: Path) -> list[Series]:
@@ -65,7 +58,7 @@ def run_json_series(path: Path) -> list[Series]:
         return []
     spec = run["spec"]
     switch = spec["normal_steps"] if spec.get("fault_steps") else None
-    rows = [(int(step), float(error), *(list(rest) + [None] * 4)[:4]) for step, error, *rest in signal]
+    rows = [EpisodeSignals.from_record(row) for row in signal]
     name = run.get("run_id", path.stem)
     normal_phase = f"{path.parent}/{spec['method']}__s{spec['seed']}" if switch is not None else f"{path.parent}/{name}"
     return [Series(name, rows, switch, normal_phase)]
@@ -79,7 +72,7 @@ def probe_series(path: Path) -> list[Series]:
         # The switch is at the end of the episode before the first faulty one.
         switch = next((step - 50 for step, fault, _ in rows if fault != "none"), None)
         name = f"{path.stem}:{seed}"
-        found.append(Series(name, [(step, error, None, None, None, None) for step, _, error in rows], switch, name))
+        found.append(Series(name, [EpisodeSignals.from_record((step, error)) for step, _, error in rows], switch, name))
     return found
 
 
@@ -103,7 +96,7 @@ def main() -> None:
                         help="floor of the CUSUM's spread (the config's detector_min_spread)")
     parser.add_argument("--min-level", type=float, nargs="+", default=[0.0],
                         help="drop detections whose episode error is below this (replay_changes)")
-    parser.add_argument("--signal", nargs="+", choices=("episode", *SIGNAL_COLUMNS), default=["episode"],
+    parser.add_argument("--signal", nargs="+", choices=DETECTOR_SIGNALS, default=["episode"],
                         help="what the test watches (the config's detector_signal)")
     parser.add_argument("--min-share", type=float, nargs="+", default=[0.0],
                         help="familiar, local: skip episodes with a smaller share of familiar transitions")

@@ -118,8 +118,8 @@ class FlowNetsLearner:
         return [dict(record) for record in self.agent.detections]
 
     def detector_signal(self) -> list[list[float | None]]:
-        """[env step, G's error, its error on the familiar transitions, their share, the local ratio] of every
-        episode the fault monitor tested (adaptation.FaultMonitor.signals)."""
+        """adaptation.SignalRecord of every episode the fault monitor tested (FaultMonitor.signals): env step,
+        G's error, its error on the familiar transitions, their share, the local ratio on them and on all."""
         return [list(entry) for entry in self.agent.monitor.signals]
 
     def extra_counters(self) -> dict[str, Any]:

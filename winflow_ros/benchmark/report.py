@@ -220,10 +220,10 @@ def check_report(out_dir: str | Path, settings: metrics.SampleEfficiencySettings
     committed = store.report_dir / "report.md"
     if not committed.is_file():
         raise ReportError(f"no report to check: {committed} does not exist")
+    if not store.runs_dir.is_dir():
+        raise ReportError(f"{committed} cannot be redrawn: {store.runs_dir} does not exist")
     with tempfile.TemporaryDirectory() as scratch:
         copy = Path(scratch) / store.out_dir.name  # the same folder name: the Runs line names it
-        if not store.runs_dir.is_dir():
-            raise ReportError(f"{committed} cannot be redrawn: {store.runs_dir} does not exist")
         shutil.copytree(store.runs_dir, copy / "runs")
         redrawn = write_report(copy, settings, log).read_text("utf-8")
     return list(difflib.unified_diff(committed.read_text("utf-8").splitlines(), redrawn.splitlines(),

@@ -36,6 +36,7 @@ docs/learning.md ("Adapting to faults").
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -141,8 +142,22 @@ class EpisodeSignals:
         return {"episode": self.error, "familiar": self.familiar_error, "local": self.local_ratio,
                 "local_all": self.local_all_ratio}[signal]
 
+    def tested(self, signal: str, min_share: float) -> float | None:
+        """The value the tests watch for this signal, None where the episode is not tested (no value, or
+        for the familiar-only signals fewer than min_share of its transitions familiar)."""
+        if signal in SHARE_TESTED and (self.familiar_share or 0.0) < min_share:
+            return None
+        return self.value(signal)
+
     def as_record(self, env_step: int) -> SignalRecord:
         return env_step, self.error, self.familiar_error, self.familiar_share, self.local_ratio, self.local_all_ratio
+
+    @classmethod
+    def from_record(cls, record: Sequence[Any]) -> tuple[int, EpisodeSignals]:
+        """(env step, signals) of an as_record() row; older rows (checkpoints, run JSONs) lack the later values."""
+        env_step, error, *optional = record
+        values = (list(optional) + [None] * 4)[:4]
+        return int(env_step), cls(float(error), *(None if value is None else float(value) for value in values))
 
 
 def _transition_errors(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor,
@@ -227,8 +242,8 @@ class FaultMonitor:
         """
         current = episode_signals(retrieval, obs, action, next_obs, hood)
         self.signals.append(current.as_record(env_step))
-        tested = current.value(signal)
-        if tested is None or (signal in SHARE_TESTED and (current.familiar_share or 0.0) < min_share):
+        tested = current.tested(signal, min_share)
+        if tested is None:
             return None
         detection: Detection | None = None
         kind = "change"
@@ -312,14 +327,8 @@ class FaultMonitor:
         self.detections = [dict(record) for record in state["detections"]]
         # Checkpoints written before the series was kept have none (it starts at the resume), and
         # older ones have shorter records.
-        self.signals = [_signal_entry(*entry) for entry in state.get("signals", [])]
+        self.signals = [signals.as_record(step) for step, signals in map(EpisodeSignals.from_record,
+                                                                          state.get("signals", []))]
         start = int(state["reacting_from"])
         self.reacting_from = None if start < 0 else start
         self.reacting_until = int(state["reacting_until"])
-
-
-def _signal_entry(env_step: int, error: float, *optional: float | None) -> SignalRecord:
-    """A signals record from a checkpoint; older ones lack the familiar error, its share and the local ratios."""
-    values = (list(optional) + [None] * 4)[:4]
-    return EpisodeSignals(float(error), *(None if value is None else float(value) for value in values)
-                          ).as_record(int(env_step))
