@@ -13,7 +13,11 @@ summarised in log space, as the change test sees it: the intact episodes' median
 (1.4826 x MAD), each fault's median shift in spreads, and the CUSUM's mean increment per fault
 episode, E[clip(z, +-3)] - drift (detector defaults), with h / increment, the episodes a fault needs
 to be declared, beside the share of intact episodes with z > drift (what makes false alarms).
-Printed per agent and pooled over the agents. docs/learning.md ("Adapting to faults") has the figures.
+Printed per agent and pooled over the agents. Then, per transition, where the reduced range shows:
+the share of transitions whose child state has the narrowed joint within LIMIT_MARGIN of the new
+limit, their median novelty and log local ratio against the other transitions', and per episode the
+count of transitions with a local ratio above 20 (its mean, and the share of episodes with none).
+docs/learning.md ("Adapting to faults") has the figures.
 """
 from __future__ import annotations
 
@@ -33,10 +37,14 @@ from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent  # noqa: E402
 from winflow_ros.flownets.adaptation import FAMILIAR_RATIO, REFERENCE_SIZE, episode_signals, neighbourhood  # noqa: E402
 from winflow_ros.flownets.detector import DetectorSettings  # noqa: E402
+from sim_bridge.faults import FaultSpec  # noqa: E402
 
 FAULTS = ("none", "actuator_damage", "reduced_rom")
 _LOG_FLOOR = 1e-9
 _ERROR_FLOOR = 1e-6  # adaptation._ERROR_FLOOR
+LIMIT_MARGIN = 0.05  # rad: a child state this close to the reduced range's limit is "at the limit"
+HIGH_RATIO = 20.0    # a transition with a local ratio above this counts as one where G's model broke
+_ROM = FaultSpec()   # the catalogue's reduced range (joint1, [-1.5, 1.5])
 
 
 @dataclass(frozen=True)
@@ -49,6 +57,7 @@ class PlayedEpisode:
     neighbour_errors: np.ndarray
     parent_spread: np.ndarray  # the spread of the neighbours' parents (mean over state dimensions of their variance)
     local_ratio: float | None
+    narrowed_angle: np.ndarray  # the angle of the reduced range's joint in each child state (rad)
 
     @property
     def familiar(self) -> np.ndarray:
@@ -138,8 +147,10 @@ def episode_transitions(agent: WINFlowNetsAgent, fault: str, episodes: int, seed
             errors = (agent.retrieval(tensors[2], tensors[1]) - tensors[0]).pow(2).mean(dim=-1).numpy()
             neighbour_errors = (agent.retrieval(hood.next_obs, hood.action) - hood.obs).pow(2).mean(dim=-1)
         spread = hood.obs.var(dim=1).mean(dim=-1).numpy()
+        joint = int(_ROM.joint.removeprefix("joint"))  # observation: cos q (2), sin q (2), ...
+        angle = np.arctan2(child[:, 2 + joint], child[:, joint])
         found.append(PlayedEpisode(errors, hood.novelty, neighbour_errors.mean(dim=1).numpy(), spread,
-                                   episode_signals(agent.retrieval, *tensors, hood).local_ratio))
+                                   episode_signals(agent.retrieval, *tensors, hood).local_ratio, angle))
     return found
 
 
@@ -157,6 +168,27 @@ def summarise(values: dict[str, list[float]], settings: DetectorSettings) -> lis
         episodes = f"{settings.threshold / increment:.1f}" if increment > 0 else "never"
         lines.append(f"{fault}: median shift {np.median(faulty):+.2f} spreads, increment {increment:+.2f}, "
                      f"declared after about {episodes} episodes (n {len(faulty)})")
+    return lines
+
+
+def per_transition(played: dict[str, list[PlayedEpisode]]) -> list[str]:
+    """One line per fault: where the reduced range's limit is touched, and how often G's model breaks."""
+    low, high = _ROM.joint_range
+    lines = []
+    for fault, episodes in played.items():
+        novelty = np.concatenate([episode.novelty for episode in episodes])
+        log_ratio = np.concatenate([_log_ratios(episode.errors, episode.neighbour_errors) for episode in episodes])
+        angle = np.concatenate([episode.narrowed_angle for episode in episodes])
+        at_limit = (angle <= low + LIMIT_MARGIN) | (angle >= high - LIMIT_MARGIN)
+        counts = np.array([np.sum(_log_ratios(e.errors, e.neighbour_errors) > math.log(HIGH_RATIO)) for e in episodes])
+        touched = np.mean([np.any((e.narrowed_angle <= low + LIMIT_MARGIN) | (e.narrowed_angle >= high - LIMIT_MARGIN))
+                           for e in episodes])
+        split = (f"at the limit: novelty {np.median(novelty[at_limit]):.2f}, log ratio {np.median(log_ratio[at_limit]):+.2f}"
+                 if at_limit.any() else "at the limit: none")
+        lines.append(f"{fault}: {at_limit.mean():.0%} of transitions at the limit, {touched:.0%} of episodes touch it; "
+                     f"{split}; elsewhere novelty {np.median(novelty[~at_limit]):.2f}, log ratio "
+                     f"{np.median(log_ratio[~at_limit]):+.2f}; ratio > {HIGH_RATIO:g}: {counts.mean():.2f} per episode, "
+                     f"none in {np.mean(counts == 0):.0%} of episodes")
     return lines
 
 
@@ -180,6 +212,9 @@ def main() -> None:
             for fault in FAULTS:
                 pooled[name][fault] += values[fault]
             print(f"  {name}: " + "; ".join(summarise(values, settings)))
+        print("  per transition (reduced range: " + f"{_ROM.joint} in [{_ROM.joint_range[0]:g}, {_ROM.joint_range[1]:g}]):")
+        for line in per_transition(played):
+            print(f"    {line}")
     if len(args.agents) > 1:
         print(f"== pooled over {len(args.agents)} agents")
         for name in STATISTICS:

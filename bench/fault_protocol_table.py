@@ -1,9 +1,10 @@
 """Prints the fault-protocol table of benchmark runs: per method and fault, seed means, and paired differences.
 
-    .venv/bin/python bench/fault_protocol_table.py RESULTS_DIR [RESULTS_DIR ...]
+    .venv/bin/python bench/fault_protocol_table.py RESULTS_DIR [LABEL=RESULTS_DIR ...]
 
 RESULTS_DIR is a benchmark --out folder (its runs/*.json and *.csv); several folders are read as one
-set. For each fault condition and method: the normal-phase final performance (last 20 evaluations
+set. A folder given as LABEL=RESULTS_DIR has its methods named "method (LABEL)", so two sweeps of one
+method with different settings (e.g. the reaction on and off) are told apart. For each fault condition and method: the normal-phase final performance (last 20 evaluations
 before the switch), the return at the switch (the carried-over policy on the broken arm), 10k steps
 after it, the fault-phase final performance (last 20), its sample efficiency and the sampled
 training return at the end (flow methods), each as the mean over seeds with the per-seed values.
@@ -29,11 +30,19 @@ from winflow_ros.benchmark.spec import CONDITIONS  # noqa: E402
 AFTER_SWITCH = 10_000  # env steps after the switch of the "10k after" column
 
 
-def load_runs(folders: list[Path]) -> list[dict]:
+def labelled_folder(text: str) -> tuple[str | None, Path]:
+    """LABEL=RESULTS_DIR or RESULTS_DIR."""
+    label, separator, folder = text.partition("=")
+    return (label, Path(folder)) if separator else (None, Path(text))
+
+
+def load_runs(folders: list[tuple[str | None, Path]]) -> list[dict]:
     runs = []
-    for folder in folders:
+    for label, folder in folders:
         for path in sorted((folder / "runs").glob("*.json")):
             summary = json.loads(path.read_text())
+            if label:
+                summary["method"] = f"{summary['method']} ({label})"
             with open(path.with_suffix(".csv"), newline="") as stream:
                 summary["rows"] = [{k: float(v) if k not in ("phase",) else v for k, v in row.items()}
                                    for row in csv.DictReader(stream)]
@@ -62,7 +71,7 @@ def bootstrap(differences: np.ndarray, resamples: int = 10_000) -> tuple[float, 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("folders", nargs="+", type=Path)
+    parser.add_argument("folders", nargs="+", type=labelled_folder, metavar="[LABEL=]RESULTS_DIR")
     runs = load_runs(parser.parse_args().folders)
     for condition in [c for c in CONDITIONS if c != "normal"]:
         members = [run for run in runs if run["condition"] == condition]

@@ -9,6 +9,7 @@ Also `python -m winflow_ros.benchmark ...`. Rerunning a sweep command resumes it
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import sys
@@ -22,7 +23,8 @@ from winflow_ros.analysis import metrics
 from winflow_ros.benchmark.report import ReportError, check_report, write_report
 from winflow_ros.benchmark.results import ResultStore
 from winflow_ros.benchmark.spec import (
-    CONDITIONS, DEFAULT_EVAL_EPISODES, DEFAULT_EVAL_SEED, FLOWNET_METHODS, METHODS, RunSpec, flownets_spec_config,
+    CONDITIONS, DEFAULT_EVAL_EPISODES, DEFAULT_EVAL_SEED, FLOWNET_METHODS, METHODS, ReplayReaction, RunSpec,
+    flownets_spec_config,
 )
 from winflow_ros.benchmark.sweep import SweepError, run_sweep, validate_ray_address
 from winflow_ros.flownets import WINFlowNetsConfig
@@ -127,6 +129,9 @@ def sweep_parser() -> argparse.ArgumentParser:
                         help="YAML of WINFlowNetsConfig fields for the WINFlowNets methods (default: the core's defaults)")
     parser.add_argument("--set", dest="flownets_set", nargs="+", action="extend", type=_assignment, default=None,
                         metavar="FIELD=VALUE", help="override WINFlowNetsConfig fields, e.g. --set flow_batch_episodes=8")
+    parser.add_argument("--reaction-from", type=Path, default=None, metavar="RESULTS_DIR",
+                        help="sac_reaction: react at the fault-phase detections of the winflownets run of the same "
+                        "condition and seed in RESULTS_DIR/runs/, with its adapt_steps and adapt_recent_fraction")
     parser.add_argument("--workers", type=_positive_int, default=os.cpu_count() or 1,
                         help="local worker processes, one run each (default: the number of cores)")
     parser.add_argument("--ray-address", default=None,
@@ -188,11 +193,42 @@ def _flownets_base(args: argparse.Namespace, options: dict[str, Any], parser: ar
         parser.error(f"WINFlowNets config: {error}")
 
 
+def replayed_reaction(results_dir: Path, condition: str, seed: int, normal_steps: int, fault_steps: int) -> ReplayReaction:
+    """The reaction of results_dir's winflownets run of this condition and seed, for a sac_reaction run.
+
+    Only its fault-phase detections are replayed: a false alarm before the switch would make the
+    normal phase differ from plain SAC's. Raises ValueError if the run is missing, was not reacting,
+    or has another budget.
+    """
+    source = f"winflownets__{condition}__s{seed}"
+    path = results_dir / "runs" / f"{source}.json"
+    try:
+        run = json.loads(path.read_text(encoding="utf-8"))
+        spec, config = run["spec"], run["spec"]["flownets_config"]
+        detections = run["detections"]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as error:
+        raise ValueError(f"--reaction-from: cannot read the detections of {path}: {error}") from None
+    if (spec.get("normal_steps"), spec.get("fault_steps")) != (normal_steps, fault_steps):
+        raise ValueError(f"--reaction-from: {path} ran {spec.get('normal_steps')} + {spec.get('fault_steps')} steps, "
+                         f"this sweep {normal_steps} + {fault_steps}")
+    if not config.get("reaction", False):
+        raise ValueError(f"--reaction-from: {path} did not react to its detections (reaction: false)")
+    return ReplayReaction(
+        detections=tuple((int(d["env_step"]), int(d["change_step"])) for d in detections if d["env_step"] >= normal_steps),
+        steps=int(config["adapt_steps"]), recent_fraction=float(config["adapt_recent_fraction"]), source=source,
+    )
+
+
 def _plan(
     args: argparse.Namespace, options: dict[str, Any], base: WINFlowNetsConfig, parser: argparse.ArgumentParser
 ) -> list[RunSpec]:
     """One RunSpec per condition x method x seed; a budget that does not fit is refused here."""
     fault_steps = options["fault_steps"] if options["fault_steps"] is not None else options["steps"]
+    reacting = "sac_reaction" in options["methods"]
+    if reacting != (args.reaction_from is not None):
+        parser.error("sac_reaction needs --reaction-from RESULTS_DIR, and --reaction-from is for sac_reaction only")
+    if reacting and "normal" in options["conditions"]:
+        parser.error("sac_reaction reacts to a fault: give fault --conditions only")
     try:
         return [
             RunSpec(
@@ -205,6 +241,8 @@ def _plan(
                 eval_episodes=args.eval_episodes,
                 eval_seed=args.eval_seed,
                 flownets_config=flownets_spec_config(base, method, seed) if method in FLOWNET_METHODS else None,
+                reaction=(replayed_reaction(args.reaction_from, condition, seed, options["steps"], fault_steps)
+                          if method == "sac_reaction" else None),
             )
             for condition in options["conditions"]
             for method in options["methods"]

@@ -14,7 +14,7 @@ from winflow_ros.analysis import metrics
 from winflow_ros.benchmark.results import ResultStore, StoredRun, phase_curve
 
 METHOD_LABELS = {
-    "sac": "SAC", "ppo": "PPO", "ddpg": "DDPG", "cflownets": "CFlowNets",
+    "sac": "SAC", "sac_reaction": "SAC + the flows' reaction", "ppo": "PPO", "ddpg": "DDPG", "cflownets": "CFlowNets",
     "winflownets_v1": "WINFlowNets-v1", "winflownets_v2": "WINFlowNets-v2", "winflownets": "WINFlowNets",
 }
 METHOD_ORDER = tuple(METHOD_LABELS)  # the paper's row order, WINFlowNets last

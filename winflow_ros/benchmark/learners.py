@@ -9,6 +9,7 @@ generators and the env from (seed, step) whether the model ran on or was loaded.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import enum
 import inspect
 import json
@@ -20,6 +21,8 @@ import numpy as np
 import torch
 from stable_baselines3 import DDPG, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -28,11 +31,11 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from winflow_ros.env import task
 from winflow_ros.analysis.metrics import SAMPLED_EPISODES
 from winflow_ros.benchmark.results import atomic_write_text, commit_file
-from winflow_ros.benchmark.spec import FLOWNET_METHODS, Phase, RunSpec, derived_seed
+from winflow_ros.benchmark.spec import FLOWNET_METHODS, Phase, ReplayReaction, RunSpec, derived_seed
 from winflow_ros.flownets import CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig, trainer
 from winflow_ros.env.gym_env import ReacherFaultEnv
 
-SB3_ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO, "ddpg": DDPG}
+SB3_ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO, "ddpg": DDPG, "sac_reaction": SAC}
 # on_episode(env_steps after the episode, its return, the learner's loss and rate values): a training
 # episode's end, for the run's TensorBoard log (control.telemetry.RunBoard).
 EpisodeHook = Callable[[int, float, dict[str, float | None]], None]
@@ -174,11 +177,45 @@ class BoundaryCallback(BaseCallback):
         return not (self._stop_at_end and self.num_timesteps >= self._phase.end)
 
 
+class ReactingReplayBuffer(ReplayBuffer):
+    """SB3's replay buffer that, while a replayed reaction is on, draws its share of every batch from the
+    transitions since the change point (uniformly from all of them otherwise, exactly as ReplayBuffer does).
+
+    The env step is the number of stored transitions (one env, a buffer that never fills), so the
+    transition of env step k sits at index k - 1 and those after change step c are indices c and up.
+    """
+
+    reaction: ReplayReaction
+
+    @classmethod
+    def from_buffer(cls, buffer: ReplayBuffer, reaction: ReplayReaction) -> ReactingReplayBuffer:
+        """A copy of a plain SB3 replay buffer (its transitions and position) that reacts."""
+        if buffer.full or buffer.optimize_memory_usage or buffer.n_envs != 1:
+            raise ValueError("a reacting replay buffer needs one env, no memory optimisation and a buffer that never fills")
+        reacting = cls(buffer.buffer_size, buffer.observation_space, buffer.action_space, buffer.device,
+                       n_envs=1, handle_timeout_termination=buffer.handle_timeout_termination)
+        for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+            setattr(reacting, name, getattr(buffer, name).copy())
+        reacting.pos = buffer.pos
+        reacting.reaction = reaction
+        return reacting
+
+    def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
+        start = self.reaction.window_start(self.pos)
+        if start is None:
+            return super().sample(batch_size, env=env)
+        recent = int(round(self.reaction.recent_fraction * batch_size))
+        indices = np.concatenate([np.random.randint(start, self.pos, size=recent),
+                                  np.random.randint(0, self.pos, size=batch_size - recent)])
+        return self._get_samples(indices, env=env)
+
+
 class SB3Learner:
     """An SB3 model with SB3's default hyperparameters on the training env.
 
     The one change from the defaults: off-policy replay buffers hold min(default 1M, run budget)
     transitions, which trains identically (the buffer never fills either way) and keeps checkpoints small.
+    sac_reaction trains its normal phase as plain SAC and swaps in a ReactingReplayBuffer for the fault phase.
     """
 
     checkpoints_mid_phase = False
@@ -216,6 +253,9 @@ class SB3Learner:
               on_episode: EpisodeHook | None = None) -> None:
         """One learn() call to phase.end, starting from generators and an env reset seeded by (seed, step)."""
         self.model.set_random_seed(derived_seed(self._spec.seed, self.env_steps))
+        reaction = self._spec.reaction
+        if reaction is not None and phase.name == "fault" and not isinstance(self.model.replay_buffer, ReactingReplayBuffer):
+            self.model.replay_buffer = ReactingReplayBuffer.from_buffer(self.model.replay_buffer, reaction)
         # learn() resets the env only when it holds no last observation; force that reset, so the
         # phase starts from the seeded reset whether the model ran on or was loaded from a checkpoint.
         self.model._last_obs = None  # noqa: SLF001 - SB3 has no public way to request the reset
@@ -262,6 +302,8 @@ class SB3Learner:
                 value = getattr(self.model, name)
                 values[name] = value(1.0) if callable(value) else _plain(value)
         values["net_arch"] = _plain(getattr(self.model.policy, "net_arch", None))
+        if self._spec.reaction is not None:
+            values["reaction"] = _plain(dataclasses.asdict(self._spec.reaction))
         values["activation_fn"] = getattr(self.model.policy, "activation_fn", torch.nn.ReLU).__name__
         values["default_buffer_size"] = (
             sb3_default_buffer_size(type(self.model)) if isinstance(self.model, OffPolicyAlgorithm) else None

@@ -25,7 +25,9 @@ from winflow_ros.env import task
 from winflow_ros.flownets import VARIANTS, WINFlowNetsConfig
 
 FLOWNET_METHODS: tuple[str, ...] = VARIANTS
-SB3_METHODS: tuple[str, ...] = ("sac", "ppo", "ddpg")
+SB3_METHODS: tuple[str, ...] = ("sac", "ppo", "ddpg", "sac_reaction")
+# The method whose normal phase a method's is (they differ only in the fault phase).
+NORMAL_PHASE_METHOD = {"sac_reaction": "sac"}
 METHODS: tuple[str, ...] = FLOWNET_METHODS + SB3_METHODS
 # The normal arm, and each one-effect fault of the catalogue (the paper's two).
 CONDITION_FAULTS = {"normal": "none", **{name: name for name, effects in FAULTS.items() if len(effects) == 1}}
@@ -46,6 +48,40 @@ class Phase:
 
 
 @dataclass(frozen=True)
+class ReplayReaction:
+    """A flow run's reaction, replayed by a learner without a detector: from each detection's env step on,
+    for `steps` env steps, `recent_fraction` of every batch comes from the transitions since its change point."""
+
+    detections: tuple[tuple[int, int], ...]  # (env step of the detection, its estimated change step), in order
+    steps: int               # the flow run's adapt_steps
+    recent_fraction: float   # its adapt_recent_fraction
+    source: str              # the flow run's run_id
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "detections", tuple(tuple(pair) for pair in self.detections))
+        for pair in self.detections:
+            if len(pair) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in pair) \
+                    or not 0 <= pair[1] <= pair[0]:
+                raise ValueError(f"a reaction's detection is (env step, change step) with 0 <= change <= env step, "
+                                 f"got {pair!r}")
+        if [pair[0] for pair in self.detections] != sorted(pair[0] for pair in self.detections):
+            raise ValueError("a reaction's detections must be in env-step order")
+        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
+            raise ValueError(f"a reaction's steps must be an integer >= 1, got {self.steps!r}")
+        if not (isinstance(self.recent_fraction, (int, float)) and 0.0 <= self.recent_fraction <= 1.0):
+            raise ValueError(f"a reaction's recent_fraction must be in [0, 1], got {self.recent_fraction!r}")
+
+    def window_start(self, env_step: int) -> int | None:
+        """Where the recent window starts for an update after env_step steps (the change point of the latest
+        detection at most `steps` env steps before it), None while not reacting: the reaction covers the
+        updates after env steps detected + 1 ... detected + steps."""
+        for detected, change in reversed(self.detections):
+            if detected < env_step:
+                return change if env_step <= detected + self.steps else None
+        return None
+
+
+@dataclass(frozen=True)
 class RunSpec:
     """Everything that determines a run's results (and nothing that does not)."""
 
@@ -58,8 +94,14 @@ class RunSpec:
     eval_episodes: int = DEFAULT_EVAL_EPISODES
     eval_seed: int = DEFAULT_EVAL_SEED
     flownets_config: dict[str, Any] | None = None  # the full WINFlowNetsConfig of a flow method, else None
+    reaction: ReplayReaction | None = None  # sac_reaction only
 
     def __post_init__(self) -> None:
+        if isinstance(self.reaction, dict):
+            try:
+                object.__setattr__(self, "reaction", ReplayReaction(**self.reaction))
+            except TypeError as error:
+                raise ValueError(f"a reaction has the fields detections, steps, recent_fraction, source: {error}") from None
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; valid methods: {', '.join(METHODS)}")
         if self.condition not in CONDITIONS:
@@ -85,6 +127,15 @@ class RunSpec:
                 raise ValueError(f"{name} must be a positive multiple of eval_every ({self.eval_every}), got {value}")
         if (self.method in FLOWNET_METHODS) != (self.flownets_config is not None):
             raise ValueError(f"flownets_config is required for flow methods and only for them (method {self.method!r})")
+        if (self.method == "sac_reaction") != (self.reaction is not None):
+            raise ValueError(f"a reaction is required for sac_reaction and only for it (method {self.method!r})")
+        if self.reaction is not None:
+            if self.condition == "normal":
+                raise ValueError("sac_reaction reacts to a fault: the normal condition has none")
+            outside = [step for step, _ in self.reaction.detections if not self.normal_steps <= step <= self.total_steps]
+            if outside:
+                raise ValueError(f"the reaction's detections must fall in the fault phase "
+                                 f"[{self.normal_steps}, {self.total_steps}], got {outside}")
         if self.flownets_config is not None:
             config = WINFlowNetsConfig.from_dict(self.flownets_config)
             if config.variant != self.method or config.seed != self.seed:
@@ -106,7 +157,9 @@ class RunSpec:
     @property
     def normal_phase_key(self) -> str:
         """Equal for runs whose normal phase is the same: all of the spec but condition and fault_steps."""
-        shared = {key: value for key, value in self.to_dict().items() if key not in ("condition", "fault_steps")}
+        shared = {key: value for key, value in self.to_dict().items()
+                  if key not in ("condition", "fault_steps", "reaction")}
+        shared["method"] = NORMAL_PHASE_METHOD.get(self.method, self.method)
         return json.dumps(shared, sort_keys=True)
 
     @property
@@ -125,7 +178,11 @@ class RunSpec:
         return normal, Phase("fault", CONDITION_FAULTS[self.condition], self.normal_steps, self.total_steps)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The spec as JSON holds it (no `reaction` key where there is none, as in specs stored before it existed)."""
+        values = json.loads(json.dumps(dataclasses.asdict(self)))
+        if values["reaction"] is None:
+            del values["reaction"]
+        return values
 
     def matches(self, stored: Any) -> bool:
         """Whether a stored spec (a checkpoint's or a completed run's) is this run's.

@@ -34,7 +34,7 @@ REDRAW_S = 1.0  # s between two redraws of the sweep's progress bar on a termina
 # Rough training cost per env step on one core of the 2-core development machine (ms), only to
 # start the longest runs first, so that the pool does not end with one long run on one core.
 _MS_PER_STEP = {
-    "sac": 25.0, "ddpg": 20.0, "ppo": 1.0,
+    "sac": 25.0, "sac_reaction": 25.0, "ddpg": 20.0, "ppo": 1.0,
     "winflownets": 10.0, "winflownets_v1": 10.0, "winflownets_v2": 10.0, "cflownets": 5.0,
 }
 _RAY_ADDRESS = re.compile(r"^(auto|ray://[^\s:/]+:\d{1,5}|[^\s:/]+:\d{1,5})$")

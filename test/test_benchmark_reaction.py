@@ -1,0 +1,124 @@
+"""sac_reaction: SB3 SAC given a flow run's reaction at that run's detections (the honesty row of issue 18).
+
+Real SB3 buffers and training, real MuJoCo, at tiny budgets.
+"""
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.buffers import ReplayBuffer
+
+from winflow_ros.benchmark import cli
+from winflow_ros.benchmark.learners import ReactingReplayBuffer
+from winflow_ros.benchmark.runs import execute_chain, execute_run
+from winflow_ros.benchmark.spec import ReplayReaction, RunSpec
+
+NORMAL_STEPS, FAULT_STEPS, EVAL_EVERY = 200, 200, 50
+DETECTED, CHANGE = 250, 210
+REACTION = ReplayReaction(detections=((DETECTED, CHANGE),), steps=100, recent_fraction=0.5,
+                          source="winflownets__actuator_damage__s0")
+
+
+def spec(method: str, reaction: ReplayReaction | None = None) -> RunSpec:
+    return RunSpec(method=method, condition="actuator_damage", seed=0, normal_steps=NORMAL_STEPS,
+                   fault_steps=FAULT_STEPS, eval_every=EVAL_EVERY, eval_episodes=2, reaction=reaction)
+
+
+def filled_buffer(size: int) -> ReplayBuffer:
+    space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    buffer = ReplayBuffer(1000, space, space, device="cpu")
+    for index in range(size):  # the observation is the transition's index
+        value = np.array([[float(index)]], np.float32)
+        buffer.add(value, value, value, np.zeros(1), np.zeros(1), [{}])
+    return buffer
+
+
+def test_the_reaction_window_follows_the_latest_detection():
+    reaction = ReplayReaction(detections=((300, 250), (900, 880)), steps=100, recent_fraction=0.5, source="x")
+    assert [reaction.window_start(step) for step in (300, 301, 400, 401, 900, 901, 1000, 1001)] == \
+        [None, 250, 250, None, None, 880, 880, None]
+
+
+def test_a_reacting_buffer_draws_its_share_from_the_window_and_otherwise_samples_as_sb3_does():
+    plain = filled_buffer(260)
+    reacting = ReactingReplayBuffer.from_buffer(plain, REACTION)
+    np.random.seed(3)
+    recent = reacting.sample(256).observations.numpy().ravel()  # pos 260: reacting after 250, window from 210
+    assert np.sum(recent >= CHANGE) >= 128 and recent.max() < 260
+    assert abs(np.mean(recent[:128] >= CHANGE) - 1.0) < 1e-9  # the first half: all from the window
+    # Before the detection and after the reaction the batches are SB3's own, draw for draw.
+    for size in (250, 351):
+        before = filled_buffer(size)
+        copy = ReactingReplayBuffer.from_buffer(before, REACTION)
+        np.random.seed(5)
+        expected = before.sample(64).observations.numpy()
+        np.random.seed(5)
+        assert np.array_equal(copy.sample(64).observations.numpy(), expected)
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"reaction": None, "method": "sac_reaction"}, "required for sac_reaction and only for it"),
+        ({"method": "sac"}, "required for sac_reaction and only for it"),
+        ({"reaction": {**json.loads(json.dumps(REACTION.__dict__)), "detections": [[150, 100]]}},
+         r"must fall in the fault phase \[200, 400\]"),
+        ({"reaction": {**json.loads(json.dumps(REACTION.__dict__)), "detections": [[250, 260]]}},
+         "0 <= change <= env step"),
+        ({"reaction": {**json.loads(json.dumps(REACTION.__dict__)), "steps": 0}}, "steps must be an integer >= 1"),
+        ({"reaction": {"detections": []}}, "a reaction has the fields"),
+        ({"condition": "normal", "fault_steps": 0}, "normal condition has none"),
+    ],
+)
+def test_bad_reactions_are_refused(changes, message):
+    with pytest.raises(ValueError, match=message):
+        RunSpec.from_dict({**spec("sac_reaction", REACTION).to_dict(), **changes})
+
+
+def test_a_reacting_spec_round_trips_through_json_and_shares_plain_sacs_normal_phase():
+    reacting = spec("sac_reaction", REACTION)
+    stored = json.loads(json.dumps(reacting.to_dict()))
+    assert RunSpec.from_dict(stored) == reacting and reacting.matches(stored)
+    assert "reaction" not in spec("sac").to_dict()  # specs without one read as before
+    assert reacting.normal_phase_key == spec("sac").normal_phase_key
+    assert reacting.run_id == "sac_reaction__actuator_damage__s0"
+
+
+def test_sac_with_the_reaction_is_plain_sac_until_the_detection_and_differs_after_it(tmp_path):
+    plain, reacting = spec("sac"), spec("sac_reaction", REACTION)
+    alone = execute_run(plain.to_dict(), None, progress=lambda line: None)
+    chained = execute_chain([plain.to_dict(), reacting.to_dict()], [str(tmp_path / "a"), str(tmp_path / "b")],
+                            progress=lambda line: None)
+    assert chained[1]["timing"]["normal_phase_from"] == plain.run_id
+    assert chained[1]["method_config"]["reaction"]["detections"] == [[DETECTED, CHANGE]]
+    sac_records, reacting_records = (
+        {(r["phase"], r["phase_step"]): r["eval_mean"] for r in result["records"]} for result in (alone, chained[1])
+    )
+    # Evaluations up to the detection (fault phase step 50 = env step 250) are plain SAC's; later ones are not.
+    for key in [("normal", step) for step in range(0, 201, 50)] + [("fault", 0), ("fault", 50)]:
+        assert reacting_records[key] == sac_records[key]
+    assert any(reacting_records["fault", step] != sac_records["fault", step] for step in (100, 150, 200))
+
+
+def test_the_cli_reads_the_reaction_from_a_flow_runs_json(tmp_path):
+    runs = tmp_path / "flows" / "runs"
+    runs.mkdir(parents=True)
+    source = {"spec": {"normal_steps": 200, "fault_steps": 200,
+                       "flownets_config": {"reaction": True, "adapt_steps": 100, "adapt_recent_fraction": 0.5}},
+              "detections": [{"env_step": 150, "change_step": 120, "kind": "change"},
+                             {"env_step": 250, "change_step": 210, "kind": "change"}]}
+    (runs / "winflownets__actuator_damage__s0.json").write_text(json.dumps(source))
+    assert cli.replayed_reaction(tmp_path / "flows", "actuator_damage", 0, 200, 200) == REACTION  # the false alarm left out
+    with pytest.raises(ValueError, match="ran 200 \\+ 200 steps, this sweep 200 \\+ 100"):
+        cli.replayed_reaction(tmp_path / "flows", "actuator_damage", 0, 200, 100)
+    with pytest.raises(ValueError, match="cannot read the detections"):
+        cli.replayed_reaction(tmp_path / "flows", "reduced_rom", 0, 200, 200)
+    source["spec"]["flownets_config"]["reaction"] = False
+    (runs / "winflownets__actuator_damage__s0.json").write_text(json.dumps(source))
+    with pytest.raises(ValueError, match="did not react"):
+        cli.replayed_reaction(tmp_path / "flows", "actuator_damage", 0, 200, 200)
+    for argv in (["--methods", "sac_reaction", "--conditions", "actuator_damage"],
+                 ["--methods", "sac", "--reaction-from", str(tmp_path)]):
+        with pytest.raises(SystemExit):
+            cli.main(["--out", str(tmp_path / "out"), *argv])
