@@ -176,18 +176,17 @@ def per_transition(played: dict[str, list[PlayedEpisode]]) -> list[str]:
     low, high = _ROM.joint_range
     lines = []
     for fault, episodes in played.items():
-        novelty = np.concatenate([episode.novelty for episode in episodes])
-        log_ratio = np.concatenate([_log_ratios(episode.errors, episode.neighbour_errors) for episode in episodes])
-        angle = np.concatenate([episode.narrowed_angle for episode in episodes])
-        at_limit = (angle <= low + LIMIT_MARGIN) | (angle >= high - LIMIT_MARGIN)
-        counts = np.array([np.sum(_log_ratios(e.errors, e.neighbour_errors) > math.log(HIGH_RATIO)) for e in episodes])
-        touched = np.mean([np.any((e.narrowed_angle <= low + LIMIT_MARGIN) | (e.narrowed_angle >= high - LIMIT_MARGIN))
-                           for e in episodes])
-        split = (f"at the limit: novelty {np.median(novelty[at_limit]):.2f}, log ratio {np.median(log_ratio[at_limit]):+.2f}"
-                 if at_limit.any() else "at the limit: none")
-        lines.append(f"{fault}: {at_limit.mean():.0%} of transitions at the limit, {touched:.0%} of episodes touch it; "
-                     f"{split}; elsewhere novelty {np.median(novelty[~at_limit]):.2f}, log ratio "
-                     f"{np.median(log_ratio[~at_limit]):+.2f}; ratio > {HIGH_RATIO:g}: {counts.mean():.2f} per episode, "
+        at_limit = [(e.narrowed_angle <= low + LIMIT_MARGIN) | (e.narrowed_angle >= high - LIMIT_MARGIN) for e in episodes]
+        log_ratios = [_log_ratios(e.errors, e.neighbour_errors) for e in episodes]
+        counts = np.array([np.sum(ratios > math.log(HIGH_RATIO)) for ratios in log_ratios])
+        touched = np.mean([limit.any() for limit in at_limit])
+        novelty, log_ratio = np.concatenate([e.novelty for e in episodes]), np.concatenate(log_ratios)
+        limit = np.concatenate(at_limit)
+        split = (f"at the limit: novelty {np.median(novelty[limit]):.2f}, log ratio {np.median(log_ratio[limit]):+.2f}"
+                 if limit.any() else "at the limit: none")
+        lines.append(f"{fault}: {limit.mean():.0%} of transitions at the limit, {touched:.0%} of episodes touch it; "
+                     f"{split}; elsewhere novelty {np.median(novelty[~limit]):.2f}, log ratio "
+                     f"{np.median(log_ratio[~limit]):+.2f}; ratio > {HIGH_RATIO:g}: {counts.mean():.2f} per episode, "
                      f"none in {np.mean(counts == 0):.0%} of episodes")
     return lines
 

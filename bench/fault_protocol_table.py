@@ -4,10 +4,12 @@
 
 RESULTS_DIR is a benchmark --out folder (its runs/*.json and *.csv); several folders are read as one
 set. A folder given as LABEL=RESULTS_DIR has its methods named "method (LABEL)", so two sweeps of one
-method with different settings (e.g. the reaction on and off) are told apart. For each fault condition and method: the normal-phase final performance (last 20 evaluations
-before the switch), the return at the switch (the carried-over policy on the broken arm), 10k steps
-after it, the fault-phase final performance (last 20), its sample efficiency and the sampled
-training return at the end (flow methods), each as the mean over seeds with the per-seed values.
+method with different settings (e.g. the reaction on and off) are told apart. For each fault
+condition and method: the normal-phase final performance (the benchmark's final-performance metric
+over the evaluations before the switch; the header says how many), the return at the switch (the
+carried-over policy on the broken arm), 10k steps after it, the fault-phase final performance, its
+sample efficiency and the sampled training return at the end (flow methods), each as the mean over
+seeds with the per-seed values.
 Then every pair of methods, paired by seed: the mean difference of the fault-phase final
 performance with a 95 % percentile-bootstrap interval over seeds.
 """
@@ -63,6 +65,12 @@ def cell(values: list[float | None]) -> str:
     return f"{statistics.fmean(present):.2f}{spread} ({', '.join(f'{v:.2f}' for v in present)})"
 
 
+def evaluation_count(runs: list[dict], metrics_key: str) -> str:
+    """How many evaluations the runs' final performance averages ("last N"; several counts: each)."""
+    counts = sorted({run[metrics_key]["final_evaluations"] for run in runs})
+    return "last " + "/".join(str(count) for count in counts)
+
+
 def bootstrap(differences: np.ndarray, resamples: int = 10_000) -> tuple[float, float]:
     draws = np.random.default_rng(0).choice(differences, size=(resamples, differences.size)).mean(axis=1)
     low, high = np.percentile(draws, [2.5, 97.5])
@@ -79,7 +87,8 @@ def main() -> int:
             continue
         methods = sorted({run["method"] for run in members})
         print(f"\n### {condition}\n")
-        print("| method | seeds | normal phase, final (last 20) | at the switch | 10k after | fault final (last 20)"
+        print(f"| method | seeds | normal phase, final ({evaluation_count(members, 'normal_phase_metrics')}) | at the switch"
+              f" | 10k after | fault final ({evaluation_count(members, 'metrics')})"
               " | sample efficiency after the switch | sampled return at the end |")
         print("| --- | --- | --- | --- | --- | --- | --- | --- |")
         for method in methods:

@@ -25,6 +25,9 @@ def spec(method: str, reaction: ReplayReaction | None = None) -> RunSpec:
                    fault_steps=FAULT_STEPS, eval_every=EVAL_EVERY, eval_episodes=2, reaction=reaction)
 
 
+STORED_REACTION = spec("sac_reaction", REACTION).to_dict()["reaction"]  # as a run JSON holds it
+
+
 def filled_buffer(size: int) -> ReplayBuffer:
     space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
     buffer = ReplayBuffer(1000, space, space, device="cpu")
@@ -62,11 +65,11 @@ def test_a_reacting_buffer_draws_its_share_from_the_window_and_otherwise_samples
     [
         ({"reaction": None, "method": "sac_reaction"}, "required for sac_reaction and only for it"),
         ({"method": "sac"}, "required for sac_reaction and only for it"),
-        ({"reaction": {**json.loads(json.dumps(REACTION.__dict__)), "detections": [[150, 100]]}},
+        ({"reaction": {**STORED_REACTION, "detections": [[150, 100]]}},
          r"must fall in the fault phase \[200, 400\]"),
-        ({"reaction": {**json.loads(json.dumps(REACTION.__dict__)), "detections": [[250, 260]]}},
+        ({"reaction": {**STORED_REACTION, "detections": [[250, 260]]}},
          "0 <= change <= env step"),
-        ({"reaction": {**json.loads(json.dumps(REACTION.__dict__)), "steps": 0}}, "steps must be an integer >= 1"),
+        ({"reaction": {**STORED_REACTION, "steps": 0}}, "steps must be an integer >= 1"),
         ({"reaction": {"detections": []}}, "a reaction has the fields"),
         ({"condition": "normal", "fault_steps": 0}, "normal condition has none"),
     ],

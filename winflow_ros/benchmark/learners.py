@@ -9,7 +9,6 @@ generators and the env from (seed, step) whether the model ran on or was loaded.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import enum
 import inspect
 import json
@@ -303,7 +302,7 @@ class SB3Learner:
                 values[name] = value(1.0) if callable(value) else _plain(value)
         values["net_arch"] = _plain(getattr(self.model.policy, "net_arch", None))
         if self._spec.reaction is not None:
-            values["reaction"] = _plain(dataclasses.asdict(self._spec.reaction))
+            values["reaction"] = self._spec.to_dict()["reaction"]
         values["activation_fn"] = getattr(self.model.policy, "activation_fn", torch.nn.ReLU).__name__
         values["default_buffer_size"] = (
             sb3_default_buffer_size(type(self.model)) if isinstance(self.model, OffPolicyAlgorithm) else None
