@@ -7,6 +7,7 @@ Run from the repository root:
   .venv/bin/python bench/bench_learning.py compare --steps 20000 --eval-every 2000 --seeds 0 1 2 \
       --config default: --config bigger_batch_K:flow_batch_episodes=16,flow_actions=99
   .venv/bin/python bench/bench_learning.py agents results/normal/runs/*/agent-*.ckpt [--episodes 20]
+  .venv/bin/python bench/bench_learning.py precision [results/normal/runs/*/agent-*.ckpt]
   .venv/bin/python bench/bench_learning.py all        (throughput, latency, memory)
 docs/learning.md has the commands and figures of the measurements it reports.
 
@@ -17,7 +18,9 @@ the choice of M), p50/p99. memory: peak RSS of a process that fills a 1M-transit
 trains from it (getrusage maxrss, in a child process so nothing else is counted). compare: learning
 curves of named configs (default + field=value changes) over seeds, evaluated on the dense return,
 with the sampled training episodes' return beside the greedy one. agents: greedy and sampled
-returns of saved agents on the evaluation episodes.
+returns of saved agents on the evaluation episodes. precision: what `matmul_precision: bf16` computes
+on this CPU, against float32 and against factors really rounded to bfloat16, on F's log-flows over
+the M candidates and on a gradient (saved agents, or a fresh one).
 """
 from __future__ import annotations
 
@@ -216,6 +219,86 @@ def bench_latency(args: argparse.Namespace) -> None:
                   f" | CPU p50 {np.percentile(cpu, 50):.3f} p99 {np.percentile(cpu, 99):.3f}{marker}")
 
 
+# ------------------------------------------------------------------------------------ precision
+def greedy_states(agent: WINFlowNetsAgent, count: int) -> torch.Tensor:
+    """(count, S) states the agent's greedy policy visits on the evaluation episodes."""
+    env, states = make_env(seed=EVAL_SEED), []
+    for index in range(count // 50 + 1):
+        obs, _ = env.reset(seed=EVAL_SEED + index)
+        for _ in range(50):
+            states.append(obs)
+            obs, *_ = env.step(agent.act(obs, deterministic=True))
+    return torch.from_numpy(np.asarray(states[:count], dtype=np.float32))
+
+
+def rounded_to_bf16(flow: torch.nn.Module) -> torch.nn.Module:
+    """A copy of F whose Linear layers round their weights and inputs to bfloat16 and sum in float32:
+    what bf16 matrix products compute, emulated exactly in float32."""
+    import copy
+
+    class Bf16Linear(torch.nn.Linear):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return torch.nn.functional.linear(x.bfloat16().float(), self.weight.bfloat16().float(), self.bias)
+
+    clone = copy.deepcopy(flow)
+    for module in clone.modules():
+        if type(module) is torch.nn.Linear:
+            module.__class__ = Bf16Linear
+    return clone
+
+
+def precision_figures(agent: WINFlowNetsAgent, states: torch.Tensor) -> dict[str, float]:
+    """bf16 mode and emulated bf16 rounding against float32: log-flow errors in nats (x the sampler's
+    scale) over M candidates per state, argmax agreement, and a gradient's relative error."""
+    from winflow_ros.flownets.acting import log_flow_scale
+
+    scale, candidates = log_flow_scale(agent.config), agent.config.candidate_actions
+    generator = torch.Generator().manual_seed(0)
+    actions = torch.rand((states.shape[0], candidates, ACTION_DIM), generator=generator) * 2.0 - 1.0
+    emulated = rounded_to_bf16(agent.flow)
+    with torch.inference_mode():
+        with matmul_precision("ieee"):
+            exact = agent.flow(states.unsqueeze(1), actions)
+            rounded = emulated(states.unsqueeze(1), actions)
+        with matmul_precision("bf16"):
+            mode = agent.flow(states.unsqueeze(1), actions)
+
+    def gradient(precision: str) -> torch.Tensor:
+        agent.flow.zero_grad()
+        with matmul_precision(precision):
+            agent.flow(states.unsqueeze(1), actions[:, :33]).mean().backward()
+        return torch.cat([parameter.grad.flatten() for parameter in agent.flow.parameters()])
+
+    exact_gradient, mode_gradient = gradient("ieee"), gradient("bf16")
+    agent.flow.zero_grad()
+    figures = {"log-flow magnitude |f| (median)": float(exact.abs().median())}
+    for label, other in (("bf16 mode", mode), ("bf16 rounding, emulated", rounded)):
+        error = (other - exact) * scale
+        figures[f"{label}: max |error| (nats)"] = float(error.abs().max())
+        figures[f"{label}: per-state error std (nats, median)"] = float(error.std(dim=1).median())
+        figures[f"{label}: argmax agrees (share of states)"] = float(
+            (other.argmax(dim=1) == exact.argmax(dim=1)).float().mean())
+    figures["bf16 mode: gradient relative error"] = float(
+        (mode_gradient - exact_gradient).norm() / exact_gradient.norm())
+    figures["spread of the log-flows over candidates (nats, median)"] = float((exact * scale).std(dim=1).median())
+    return figures
+
+
+def bench_precision(args: argparse.Namespace) -> None:
+    native = "yes" if NATIVE_BF16_FLAGS & cpu_flags() else "no"
+    print(f"matmul_precision bf16 against float32 on this CPU (native bf16 products: {native}); "
+          f"{args.states} greedy states of the evaluation episodes, M candidates each")
+    if args.paths:
+        agents = [(path, WINFlowNetsAgent.load(path)) for path in args.paths]
+    else:
+        agents = [("a fresh agent (untrained F)", WINFlowNetsAgent(default_config().replace(warmup_steps=0),
+                                                                   STATE_DIM, ACTION_DIM))]
+    for label, agent in agents:
+        print(f"  {label} ({agent.env_steps} env steps, runs at {agent.precision}):")
+        for name, value in precision_figures(agent, greedy_states(agent, args.states)).items():
+            print(f"    {name:58s} {value:10.3g}")
+
+
 # ------------------------------------------------------------------------------------ memory
 def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
@@ -411,9 +494,14 @@ def main() -> None:
     agents = commands.add_parser("agents")
     agents.add_argument("paths", nargs="+", help="agent checkpoints (e.g. a benchmark run's agent-final.ckpt)")
     agents.add_argument("--episodes", type=int, default=20)
+    precision = commands.add_parser("precision")
+    precision.add_argument("paths", nargs="*", help="agent checkpoints (default: a fresh agent)")
+    precision.add_argument("--states", type=int, default=200)
     args = parser.parse_args()
     if args.command == "agents":
         bench_agents(args)
+    elif args.command == "precision":
+        bench_precision(args)
     elif args.command == "memory-child":
         memory_child(args.transitions, args.episodes, args.save_to)
     elif args.command == "load-child":

@@ -5,8 +5,10 @@ worker pool, real MuJoCo, real WINFlowNets and SB3 training.
 """
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -178,3 +180,54 @@ def test_the_benchmark_imports_no_ros():
     code = "import sys, winflow_ros.benchmark.cli; sys.exit(any(m.split('.')[0] in ('rclpy', 'rosidl_runtime_py') for m in sys.modules))"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     assert subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, timeout=60).returncode == 0
+
+
+def _children(pid: int) -> list[int]:
+    """Pids of the live processes whose parent is `pid` (Linux /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_a_killed_sweep_leaves_no_worker_training(tmp_path):
+    """SIGKILL of the driver (no handler runs) must not leave its pool's runs training on as orphans."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
+    log, workers = tmp_path / "log.txt", []
+    long_run = [arg if arg not in ("200", "100") else "100000" for arg in TINY]
+    with log.open("w") as output:
+        driver = subprocess.Popen([sys.executable, "-m", "winflow_ros.benchmark", *long_run, "--methods", "winflownets",
+                                   "--conditions", "normal", "--workers", "1", "--out", str(tmp_path / "out")],
+                                  cwd=REPO, env=env, stdout=output, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while "normal 0/100000" not in log.read_text():  # the worker trains
+            assert driver.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.1)
+        workers += [pid for pid in _children(driver.pid)
+                    if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        assert len(workers) == 1
+        driver.kill()
+        driver.wait(timeout=10)
+        deadline = time.monotonic() + 20
+        while _alive(workers[0]):
+            assert time.monotonic() < deadline, "the sweep's worker outlived its killed driver"
+            time.sleep(0.1)
+    finally:
+        driver.kill()
+        driver.wait()
+        for pid in filter(_alive, workers):  # a failed check must not leave the orphan training either
+            os.kill(pid, signal.SIGKILL)

@@ -9,6 +9,7 @@ exception raised wherever its main thread happens to be.
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import signal
 import subprocess
@@ -22,23 +23,24 @@ _PR_SET_PDEATHSIG = 1
 _prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
 
 
-def _die_with_parent(parent_pid: int) -> Callable[[], None] | None:
+def die_with_parent(parent_pid: int) -> None:
+    """In a child process: get SIGTERM when its parent `parent_pid` dies, even by SIGKILL (Linux; elsewhere
+    a no-op). Exits at once if the parent died before the signal was set.
+
+    Safe between fork and exec (no import, no allocation beyond the call).
+    """
     if _prctl is None:
-        return None
-
-    def set_parent_death_signal() -> None:
-        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-        if os.getppid() != parent_pid:  # the parent died before the signal was set
-            os._exit(1)
-
-    return set_parent_death_signal
+        return
+    _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != parent_pid:
+        os._exit(1)
 
 
 def start_process_group(command: Sequence[str], env: dict[str, str],
                         output: IO[bytes] | int = subprocess.DEVNULL) -> subprocess.Popen:
     """Start `command` in its own process group, stdout and stderr to `output`, dying with this process."""
     return subprocess.Popen(list(command), env=env, stdout=output, stderr=subprocess.STDOUT,
-                            start_new_session=True, preexec_fn=_die_with_parent(os.getpid()))
+                            start_new_session=True, preexec_fn=functools.partial(die_with_parent, os.getpid()))
 
 
 def stop_process_group(process: subprocess.Popen, timeout: float,

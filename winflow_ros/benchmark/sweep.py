@@ -27,6 +27,7 @@ from winflow_ros.analysis import metrics
 from winflow_ros.benchmark.results import ResultStore, build_summary
 from winflow_ros.benchmark.runs import execute_chain
 from winflow_ros.benchmark.spec import RunSpec
+from winflow_common.processes import die_with_parent
 from winflow_common.progress import Progress, duration
 
 REDRAW_S = 1.0  # s between two redraws of the sweep's progress bar on a terminal (its elapsed time and ETA)
@@ -90,7 +91,11 @@ def pending_runs(specs: Sequence[RunSpec], store: ResultStore, log: Callable[[st
 
 
 def _local_executor(workers: int) -> concurrent.futures.Executor:
-    return concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    """Spawned workers that die with this process: a killed sweep leaves no run training on (and
+    checkpointing into its folder) as an orphan; the next sweep resumes from the checkpoints."""
+    return concurrent.futures.ProcessPoolExecutor(
+        max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+        initializer=die_with_parent, initargs=(os.getpid(),))
 
 
 class _RayExecutor:

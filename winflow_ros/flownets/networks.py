@@ -52,11 +52,12 @@ _precision_saved = ""
 def matmul_precision(precision: str) -> Iterator[None]:
     """float32 matrix products inside the block at `precision` (oneDNN, PyTorch's CPU backend; "auto" as resolve_precision).
 
-    "bf16" rounds the factors to bfloat16 and accumulates in float32 (relative error about 2.5e-3 per
-    product; at flow_beta 100 that moves the sampler's probabilities noticeably, so a policy's figures
-    hold for the precision it ran with), faster on CPUs with AMX or AVX512-BF16 (docs/learning.md), where the
-    networks' matrix products are most of a training step; PyTorch uses float32 on CPUs without
-    them, so bf16 results reproduce bitwise only on the same kind of CPU. "ieee" is full float32.
+    "bf16" lets oneDNN use bfloat16 for the float32 products; what that computes depends on the CPU.
+    On an AMD EPYC with AVX512-BF16 it measured float32-accurate (F's log-flows within 5e-4 nats at
+    flow_beta 100) and faster; factors truly rounded to bfloat16 would move them by about 1 nat
+    (`bench/bench_learning.py precision` measures both on a CPU). Without native bf16 it is emulated
+    (slower) or falls back to float32. Results reproduce bitwise only on the same kind of CPU.
+    "ieee" is full float32.
     PyTorch's setting is process-wide: the first block to enter sets it and the last to leave
     restores it, so blocks of two threads (realtime acting and training) may overlap; they must ask
     for the same precision (matmul_precision is fixed for a running agent).
