@@ -1,4 +1,5 @@
-"""The agent's parts on their own: the flow-reward table, the phase schedule, G's update step, the reaction's sampling."""
+"""The agent's parts on their own: the networks' two forward paths, the flow-reward table, the phase schedule, G's update
+step, the reaction's sampling."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,7 +10,7 @@ from winflow_ros.flownets import FLOW_REWARDS, WINFlowNetsConfig
 from winflow_ros.flownets.adaptation import FaultMonitor, detector_settings
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.losses import FLOW_LOSSES
-from winflow_ros.flownets.networks import RetrievalNetwork
+from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork
 from winflow_ros.flownets.phases import VARIANT_TABLE, PhaseSchedule
 from winflow_ros.flownets.retrieval_update import RetrievalUpdate
 
@@ -75,3 +76,26 @@ def test_the_reaction_widens_sampling_only_while_it_runs():
     assert monitor.sampling_scale(config, 100.0, 10) == 25.0
     assert monitor.sampling_scale(config.replace(reaction=False), 100.0, 10) == 100.0
     assert monitor.sampling_scale(config, 100.0, 50) == 100.0
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+@pytest.mark.parametrize(("state_shape", "action_shape"), [
+    ((1, 5), (64, 2)),          # acting: one state, M candidates
+    ((8, 1, 5), (8, 33, 2)),    # the outflow's child edges
+    ((8, 4, 5), (8, 4, 2)),     # one action per state
+    ((8, 4, 5), (4, 2)),        # the state has more rows than the actions: the result outgrows them
+    ((5,), (3, 2)),
+])
+def test_the_in_place_path_without_autograd_computes_what_the_autograd_path_does(layer_norm, state_shape, action_shape):
+    torch.manual_seed(0)
+    flow, retrieval = FlowNetwork(5, 2, 16, 2, layer_norm=layer_norm), RetrievalNetwork(5, 2, 16, 2)
+    state, action = torch.randn(state_shape), torch.rand(action_shape) * 2.0 - 1.0
+    kept = state.clone(), action.clone()
+    for network in (flow, retrieval):
+        with torch.no_grad():
+            fast = network(state, action)
+        reference = network(state, action).detach()
+        assert fast.shape == reference.shape == torch.broadcast_shapes(state_shape[:-1], action_shape[:-1]) + (
+            () if network is flow else (5,))
+        assert torch.equal(fast, reference)
+    assert torch.equal(state, kept[0]) and torch.equal(action, kept[1])  # the inputs are never written

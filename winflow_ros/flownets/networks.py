@@ -81,6 +81,15 @@ def matmul_precision(precision: str) -> Iterator[None]:
                 settings.fp32_precision = _precision_saved
 
 
+def _broadcasts_into(shape: torch.Size, into: torch.Size) -> bool:
+    """True when a tensor of `shape` broadcasts to exactly `into` (it can be added to one in place).
+
+    Plain tuple arithmetic: torch.broadcast_shapes (torch 2.13, CPU) takes about 30 us per call, a
+    twentieth of an acting call at M = 1000, and its first call imports torch._refs (about 1 s).
+    """
+    return len(shape) <= len(into) and all(size in (1, target) for size, target in zip(reversed(shape), reversed(into)))
+
+
 class _PairMLP(nn.Module):
     """ReLU MLP of (state, action) with broadcasting leading dimensions: state (..., 1 or n, S), action (..., n, A).
 
@@ -105,7 +114,7 @@ class _PairMLP(nn.Module):
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         hidden = self.action_in(action)
         state_part = self.state_in(state)
-        if torch.is_grad_enabled() or torch.broadcast_shapes(hidden.shape, state_part.shape) != hidden.shape:
+        if torch.is_grad_enabled() or not _broadcasts_into(state_part.shape, hidden.shape):
             return self.body(hidden + state_part)
         # Without autograd (acting, the outflow's 33 child edges per state, G's parents) the sums and ReLUs
         # go in place: a quarter less time for the outflow, since each new tensor is a pass over memory;
