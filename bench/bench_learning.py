@@ -8,6 +8,7 @@ Run from the repository root:
       --config default: --config bigger_batch_K:flow_batch_episodes=16,flow_actions=99
   .venv/bin/python bench/bench_learning.py agents results/normal/runs/*/agent-*.ckpt [--episodes 20]
   .venv/bin/python bench/bench_learning.py precision [results/normal/runs/*/agent-*.ckpt]
+  .venv/bin/python bench/bench_learning.py curves CURVES.json ... [--reference NAME] [--merge NEW=OLD1,OLD2]
   .venv/bin/python bench/bench_learning.py all        (throughput, latency, memory)
 docs/learning.md has the commands and figures of the measurements it reports.
 
@@ -18,13 +19,15 @@ the choice of M), p50/p99. memory: peak RSS of a process that fills a 1M-transit
 trains from it (getrusage maxrss, in a child process so nothing else is counted). compare: learning
 curves of named configs (default + field=value changes) over seeds, evaluated on the dense return,
 with the sampled training episodes' return beside the greedy one. agents: greedy and sampled
-returns of saved agents on the evaluation episodes. precision: what `matmul_precision: bf16` computes
+returns of saved agents on the evaluation episodes. curves: compare's table again, from the curves
+that compare runs wrote (--out), several rounds together. precision: what `matmul_precision: bf16` computes
 on this CPU, against float32 and against factors really rounded to bfloat16, on F's log-flows over
 the M candidates and on a gradient (saved agents, or a fresh one).
 """
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import multiprocessing
 import os
@@ -384,17 +387,34 @@ def paired_difference(runs: list[dict], first: str, second: str,
                       resamples: int = 10_000) -> tuple[float, float, float, int] | None:
     """Mean over seeds of first's final return minus second's (same seed), with a 95% bootstrap CI.
 
-    Pairing by seed removes what the two runs of one seed share (initial networks, targets); a lower
-    CI bound above -d says `first` is at most d worse. None with fewer than 2 paired seeds.
+    Pairing by seed removes what the two runs of one seed share (initial networks, targets), but
+    only for as long as their trajectories stay close: a difference in the last bit of one update
+    (another config, another precision, another CPU) grows within a few thousand steps into runs
+    about 0.5 apart at 20k steps (docs/learning.md, issue 16 round 3). None with fewer than 2 paired seeds.
     """
     finals = {(run["name"], run["seed"]): final_return(run) for run in runs}
     seeds = sorted(seed for name, seed in finals if name == first and (second, seed) in finals)
-    if len(seeds) < 2:
+    counts = collections.Counter((run["name"], run["seed"]) for run in runs if run["name"] in (first, second))
+    if len(seeds) < 2 or max(counts.values()) > 1:  # a seed run twice (merged configs): no pairing
         return None
     differences = np.array([finals[first, seed] - finals[second, seed] for seed in seeds])
     draws = np.random.default_rng(0).choice(differences, size=(resamples, differences.size)).mean(axis=1)
     low, high = np.percentile(draws, [2.5, 97.5])
     return float(differences.mean()), float(low), float(high), len(seeds)
+
+
+def unpaired_difference(runs: list[dict], first: str, second: str,
+                        resamples: int = 10_000) -> tuple[float, float, float] | None:
+    """first's mean final return minus second's, with a 95% bootstrap CI that resamples each config's
+    runs on their own: the honest interval once same-seed runs have drifted apart. None with fewer
+    than 2 runs of either."""
+    finals = [np.array([final_return(run) for run in runs if run["name"] == name]) for name in (first, second)]
+    if min(values.size for values in finals) < 2:
+        return None
+    rng = np.random.default_rng(0)
+    draws = [rng.choice(values, size=(resamples, values.size)).mean(axis=1) for values in finals]
+    low, high = np.percentile(draws[0] - draws[1], [2.5, 97.5])
+    return float(finals[0].mean() - finals[1].mean()), float(low), float(high)
 
 
 def bench_compare(args: argparse.Namespace) -> None:
@@ -410,27 +430,59 @@ def bench_compare(args: argparse.Namespace) -> None:
             runs = pool.map(learning_run, jobs, chunksize=1)  # one run per task: no idle worker at the end
     else:
         runs = [learning_run(job) for job in jobs]
-    print(f"{'config':24s} {'final (mean last 3 evals)':>28s} {'sampled (last 20)':>18s} {'mean over curve':>16s} "
-          f"{'s/run':>7s}  changes")
-    for name, config in configs:
+    for run in runs:
+        config = next(config for name, config in configs if name == run["name"])
+        run["changes"] = {key: value for key, value in config.to_dict().items() if base[key] != value and key != "seed"}
+    report_runs(runs)
+    if args.out:
+        Path(args.out).write_text(json.dumps(runs, indent=1))
+        print(f"curves written to {args.out}")
+
+
+def report_runs(runs: list[dict], reference: str | None = None) -> None:
+    """The comparison table of runs (one row per config name, in first-seen order) and each config's
+    difference to `reference` (default: the first), paired by seed where every seed is run once."""
+    names = list(dict.fromkeys(run["name"] for run in runs))
+    reference = names[0] if reference is None else reference
+    if reference not in names:
+        raise SystemExit(f"no runs named {reference!r} (have {', '.join(names)})")
+    print(f"{'config':24s} {'runs':>4s} {'final (mean last 3 evals)':>28s} {'sampled (last 20)':>18s} "
+          f"{'mean over curve':>16s} {'s/run':>7s}  changes")
+    for name in names:
         mine = [run for run in runs if run["name"] == name]
         finals = [final_return(run) for run in mine]
         areas = [statistics.fmean(m for _, m in run["curve"]) for run in mine]
         spread = statistics.pstdev(finals) if len(finals) > 1 else 0.0
-        changes = {key: value for key, value in config.to_dict().items() if base[key] != value and key != "seed"}
         sampled = statistics.fmean(run["sampled_final"] for run in mine)
-        print(f"{name:24s} {statistics.fmean(finals):18.2f} +- {spread:5.2f} {sampled:18.2f} "
-              f"{statistics.fmean(areas):16.2f} {statistics.fmean(run['seconds'] for run in mine):7.0f}  {changes}")
-    reference_name = configs[0][0]
-    for name, _ in configs[1:]:
-        difference = paired_difference(runs, reference_name, name)
+        print(f"{name:24s} {len(mine):4d} {statistics.fmean(finals):18.2f} +- {spread:5.2f} {sampled:18.2f} "
+              f"{statistics.fmean(areas):16.2f} {statistics.fmean(run['seconds'] for run in mine):7.0f}  "
+              f"{mine[0].get('changes', '')}")
+    if min(sum(run["name"] == name for run in runs) for name in names) < 3:
+        print("(a bootstrap interval over fewer than 3 runs only spans those runs: read it as their range, not as confidence)")
+    for name in names:
+        if name == reference:
+            continue
+        difference = paired_difference(runs, reference, name)
         if difference is not None:
             mean, low, high, count = difference
-            print(f"{reference_name} - {name}: final return difference {mean:+.2f}, 95% bootstrap CI "
+            print(f"{reference} - {name}: final return difference {mean:+.2f}, 95% bootstrap CI "
                   f"[{low:+.2f}, {high:+.2f}] over {count} paired seeds")
-    if args.out:
-        Path(args.out).write_text(json.dumps(runs, indent=1))
-        print(f"curves written to {args.out}")
+        unpaired = unpaired_difference(runs, reference, name)
+        if unpaired is not None:
+            print("{} - {}: unpaired (runs resampled per config) {:+.2f}, 95% bootstrap CI [{:+.2f}, {:+.2f}]".format(
+                reference, name, *unpaired))
+
+
+def bench_curves(args: argparse.Namespace) -> None:
+    """report_runs over the curves of earlier compare runs (--out files), configs renamed by --merge."""
+    renames = {}
+    for spec in args.merge or []:
+        new, _, olds = spec.partition("=")
+        renames.update({old: new for old in olds.split(",")})
+    runs = [run for path in args.files for run in json.loads(Path(path).read_text())]
+    for run in runs:
+        run["name"] = renames.get(run["name"], run["name"])
+    report_runs(runs, args.reference)
 
 
 # ------------------------------------------------------------------------------------ saved agents
@@ -497,8 +549,14 @@ def main() -> None:
     precision = commands.add_parser("precision")
     precision.add_argument("paths", nargs="*", help="agent checkpoints (default: a fresh agent)")
     precision.add_argument("--states", type=int, default=200)
+    curves = commands.add_parser("curves")
+    curves.add_argument("files", nargs="+", help="compare --out files")
+    curves.add_argument("--reference", default=None, help="the config the others are compared with (default: the first)")
+    curves.add_argument("--merge", action="append", help="NEW=OLD1,OLD2: count those configs' runs as one config")
     args = parser.parse_args()
-    if args.command == "agents":
+    if args.command == "curves":
+        bench_curves(args)
+    elif args.command == "agents":
         bench_agents(args)
     elif args.command == "precision":
         bench_precision(args)
