@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import copy
 import json
 import multiprocessing
 import os
@@ -48,6 +49,7 @@ from winflow_ros.env import task  # noqa: E402
 from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.analysis.metrics import SAMPLED_EPISODES  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
+from winflow_ros.flownets.acting import log_flow_scale  # noqa: E402
 from winflow_ros.flownets.networks import NATIVE_BF16_FLAGS, cpu_flags, matmul_precision, resolve_precision  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
@@ -237,8 +239,6 @@ def greedy_states(agent: WINFlowNetsAgent, count: int) -> torch.Tensor:
 def rounded_to_bf16(flow: torch.nn.Module) -> torch.nn.Module:
     """A copy of F whose Linear layers round their weights and inputs to bfloat16 and sum in float32:
     what bf16 matrix products compute, emulated exactly in float32."""
-    import copy
-
     class Bf16Linear(torch.nn.Linear):
         def forward(self, x: torch.Tensor) -> torch.Tensor:
             return torch.nn.functional.linear(x.bfloat16().float(), self.weight.bfloat16().float(), self.bias)
@@ -253,8 +253,6 @@ def rounded_to_bf16(flow: torch.nn.Module) -> torch.nn.Module:
 def precision_figures(agent: WINFlowNetsAgent, states: torch.Tensor) -> dict[str, float]:
     """bf16 mode and emulated bf16 rounding against float32: log-flow errors in nats (x the sampler's
     scale) over M candidates per state, argmax agreement, and a gradient's relative error."""
-    from winflow_ros.flownets.acting import log_flow_scale
-
     scale, candidates = log_flow_scale(agent.config), agent.config.candidate_actions
     generator = torch.Generator().manual_seed(0)
     actions = torch.rand((states.shape[0], candidates, ACTION_DIM), generator=generator) * 2.0 - 1.0

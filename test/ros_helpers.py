@@ -86,6 +86,27 @@ def node_processes_on_domain(domain: str, session: str | None = None) -> list[tu
     return found
 
 
+def alive(pid: int) -> bool:
+    """True while `pid` runs (a zombie counts as gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def child_pids(parent: int) -> list[int]:
+    """Pids of the running processes whose parent is `parent` (Linux /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            state, parent_pid = stat.read_text().rsplit(")", 1)[1].split()[:2]
+        except (FileNotFoundError, ProcessLookupError):  # gone meanwhile
+            continue
+        if int(parent_pid) == parent and state != "Z":
+            found.append(int(stat.parent.name))
+    return found
+
+
 # ---- rclpy side of the tests (imported lazily: the helpers above need no ROS) ----------------
 
 @dataclass(frozen=True)

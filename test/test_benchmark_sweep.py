@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from ros_helpers import alive, child_pids, wait_until
 from winflow_ros.benchmark import cli
 from winflow_ros.benchmark.results import EVAL_COLUMNS, records_from_csv
 
@@ -182,26 +183,6 @@ def test_the_benchmark_imports_no_ros():
     assert subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, timeout=60).returncode == 0
 
 
-def _children(pid: int) -> list[int]:
-    """Pids of the live processes whose parent is `pid` (Linux /proc)."""
-    found = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-        if int(fields[1]) == pid and fields[0] != "Z":
-            found.append(int(stat.parent.name))
-    return found
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
 def test_a_killed_sweep_leaves_no_worker_training(tmp_path):
     """SIGKILL of the driver (no handler runs) must not leave its pool's runs training on as orphans."""
@@ -217,17 +198,14 @@ def test_a_killed_sweep_leaves_no_worker_training(tmp_path):
         while "normal 0/100000" not in log.read_text():  # the worker trains
             assert driver.poll() is None and time.monotonic() < deadline, log.read_text()
             time.sleep(0.1)
-        workers += [pid for pid in _children(driver.pid)
+        workers += [pid for pid in child_pids(driver.pid)
                     if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
         assert len(workers) == 1
         driver.kill()
         driver.wait(timeout=10)
-        deadline = time.monotonic() + 20
-        while _alive(workers[0]):
-            assert time.monotonic() < deadline, "the sweep's worker outlived its killed driver"
-            time.sleep(0.1)
+        wait_until(lambda: not alive(workers[0]), timeout=20, what="the sweep's worker to exit with its killed driver")
     finally:
         driver.kill()
         driver.wait()
-        for pid in filter(_alive, workers):  # a failed check must not leave the orphan training either
+        for pid in filter(alive, workers):  # a failed check must not leave the orphan training either
             os.kill(pid, signal.SIGKILL)

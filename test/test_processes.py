@@ -6,20 +6,11 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-from ros_helpers import REPO_ROOT, TEST_SESSION_VARIABLE, node_processes_on_domain, ros_env, wait_until
+from ros_helpers import REPO_ROOT, TEST_SESSION_VARIABLE, alive, node_processes_on_domain, ros_env, wait_until
 from winflow_common.processes import start_process_group, stop_process_group
 
 SLEEPER = "import time; time.sleep(120)"
-
-
-def alive(pid: int) -> bool:
-    """True while `pid` runs (a zombie counts as gone)."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def test_a_child_gets_sigterm_when_its_parent_is_killed() -> None:
