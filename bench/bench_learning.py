@@ -30,6 +30,7 @@ import argparse
 import collections
 import copy
 import json
+import math
 import multiprocessing
 import os
 import resource
@@ -53,6 +54,8 @@ from winflow_ros.flownets.acting import log_flow_scale  # noqa: E402
 from winflow_ros.flownets.networks import NATIVE_BF16_FLAGS, cpu_flags, matmul_precision, resolve_precision  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
+from winflow_ros.flownets.temperature import sampler_entropy  # noqa: E402
+from winflow_common.processes import die_with_parent  # noqa: E402
 
 DEFAULTS = Path(__file__).resolve().parents[1] / "config" / "winflownets.yaml"
 STATE_DIM, ACTION_DIM = task.OBSERVATION_SIZE, task.ACTION_SIZE
@@ -362,18 +365,21 @@ def learning_run(job: tuple[str, dict[str, Any], int, int, int]) -> dict[str, An
     config = WINFlowNetsConfig.from_dict({**values, "seed": seed})
     env, eval_env = make_env(seed=seed), make_env(seed=EVAL_SEED)
     agent = WINFlowNetsAgent(config, STATE_DIM, ACTION_DIM)
-    curve, sampled, started, next_eval = [], [], time.perf_counter(), eval_every
+    curve, betas, sampled, started, next_eval = [], [], [], time.perf_counter(), eval_every
     while agent.env_steps < steps:
         sampled.append(run_episode(env, agent).episode_return)
         if agent.env_steps >= next_eval:
             mean, _ = evaluate(eval_env, agent, episodes=10, seed=EVAL_SEED)
             curve.append((agent.env_steps, mean))
+            betas.append((agent.env_steps, agent.flow_beta))
             next_eval += eval_every
     seconds = time.perf_counter() - started
     sampled_final = statistics.fmean(sampled[-SAMPLED_EPISODES:])
+    tuned = f", flow_beta {agent.flow_beta:.1f}" if config.flow_beta_tuning else ""
     print(f"  {name} seed {seed}: last evals {[round(m, 2) for _, m in curve[-3:]]}, last {SAMPLED_EPISODES} "
-          f"sampled training episodes {sampled_final:.2f} ({seconds:.0f} s)", flush=True)
-    return {"name": name, "seed": seed, "curve": curve, "sampled_final": sampled_final, "seconds": seconds}
+          f"sampled training episodes {sampled_final:.2f}{tuned} ({seconds:.0f} s)", flush=True)
+    return {"name": name, "seed": seed, "curve": curve, "flow_beta": betas, "sampled_final": sampled_final,
+            "seconds": seconds}
 
 
 def final_return(run: dict) -> float:
@@ -424,7 +430,8 @@ def bench_compare(args: argparse.Namespace) -> None:
     for label, value in reference_levels("normal", EVAL_SEED, 10).items():
         print(f"  reference, {label}: {value:.2f}")
     if args.jobs > 1:
-        with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+        # Workers die with this process: a killed comparison must not leave its runs training.
+        with multiprocessing.get_context("spawn").Pool(args.jobs, die_with_parent, (os.getpid(),)) as pool:
             runs = pool.map(learning_run, jobs, chunksize=1)  # one run per task: no idle worker at the end
     else:
         runs = [learning_run(job) for job in jobs]
@@ -493,18 +500,33 @@ def policy_returns(agent: WINFlowNetsAgent, episodes: int) -> tuple[float, float
     return greedy, statistics.fmean(sampled)
 
 
+def mean_sampler_entropy(agent: WINFlowNetsAgent, states: torch.Tensor) -> float:
+    """The sampler's mean differential entropy (nats) on states, at the agent's beta and candidate count."""
+    generator = torch.Generator().manual_seed(0)
+    with matmul_precision(agent.precision):
+        return float(sampler_entropy(agent.flow, states, agent.action_dim, agent.config.candidate_actions,
+                                     agent.sampling_scale, generator).mean())
+
+
 def bench_agents(args: argparse.Namespace) -> None:
-    print(f"saved agents on the {args.episodes} evaluation episodes (reset seeds {EVAL_SEED}...): "
-          "greedy (argmax of F) and sampled (actions drawn from F, as in training)")
+    candidates = f", {args.candidates} candidates per action" if args.candidates else ""
+    print(f"saved agents on the {args.episodes} evaluation episodes (reset seeds {EVAL_SEED}...){candidates}: "
+          "greedy (argmax of F) and sampled (actions drawn from F, as in training); the sampler's "
+          f"differential entropy on 200 greedy states (uniform: {ACTION_DIM * math.log(2.0):.2f} nats; SAC's "
+          f"target: {-ACTION_DIM})")
     results = []
     for path in args.paths:
         agent = WINFlowNetsAgent.load(path)
+        if args.candidates:
+            agent.config = agent.config.replace(candidate_actions=args.candidates)
         greedy, sampled = policy_returns(agent, args.episodes)
-        results.append((greedy, sampled))
-        print(f"  {path}: {agent.env_steps} env steps, phase {agent.phase}: greedy {greedy:.2f}, sampled {sampled:.2f}")
+        entropy = mean_sampler_entropy(agent, greedy_states(agent, 200))
+        results.append((greedy, sampled, entropy))
+        print(f"  {path}: {agent.env_steps} env steps, phase {agent.phase}, flow_beta {agent.flow_beta:.1f}: "
+              f"greedy {greedy:.2f}, sampled {sampled:.2f}, entropy {entropy:.2f}")
     if len(results) > 1:
-        print(f"  mean over {len(results)}: greedy {statistics.fmean(g for g, _ in results):.2f}, "
-              f"sampled {statistics.fmean(s for _, s in results):.2f}")
+        means = [statistics.fmean(column) for column in zip(*results)]
+        print(f"  mean over {len(results)}: greedy {means[0]:.2f}, sampled {means[1]:.2f}, entropy {means[2]:.2f}")
 
 
 def main() -> None:
@@ -544,6 +566,7 @@ def main() -> None:
     agents = commands.add_parser("agents")
     agents.add_argument("paths", nargs="+", help="agent checkpoints (e.g. a benchmark run's agent-final.ckpt)")
     agents.add_argument("--episodes", type=int, default=20)
+    agents.add_argument("--candidates", type=int, default=None, help="M candidates per action (default: the agent's)")
     precision = commands.add_parser("precision")
     precision.add_argument("paths", nargs="*", help="agent checkpoints (default: a fresh agent)")
     precision.add_argument("--states", type=int, default=200)

@@ -67,6 +67,9 @@ adapt_flow_updates_per_episode: 50  # F updates per episode while reacting
 # ==== probes and ablations: their defaults leave the method as it is ====
 
 # flow reward R > 0 from the dense Reacher reward r
+flow_beta_tuning: false         # exp_return: tune beta (from flow_beta) to flow_target_entropy of the sampler, as SAC tunes its temperature
+flow_target_entropy: -1.0       # flow_beta_tuning: the sampler's differential entropy per action dimension, nats (SAC: -1; uniform: log 2)
+flow_beta_lr: 0.0003            # flow_beta_tuning: step on log beta per env step and nat of entropy above the target
 inflow_edges: retrieved         # exp_return: observed edge + G's K parents in one inflow | observed (no G) | per_edge
 
 # sampling

@@ -11,6 +11,9 @@ seed: 0
 
 flow_reward: exp_dense          # additive per-step flow reward R = exp(r / reward_temperature)
 flow_beta: 30.0                 # (exp_return only)
+flow_beta_tuning: false         # (exp_return only)
+flow_target_entropy: -1.0
+flow_beta_lr: 0.0003
 discount: 0.99                  # (exp_return only)
 target_update_rate: 0.005       # (exp_return only)
 control_cost: 1.0               # (exp_return only)

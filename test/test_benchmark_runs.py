@@ -55,6 +55,7 @@ def test_the_fault_phase_continues_with_the_normal_phase_buffer(method):
     if method.startswith(("winflownets", "cflownets")):  # the sampled return of the last dual episodes
         counters = result["counters"]
         assert 0 < counters["sampled_episodes"] <= 20 and -200 < counters["sampled_return"] < 0
+        assert counters["flow_beta"] == result["method_config"]["flow_beta"]  # not tuned: as configured
         # The flow methods' fault monitor: its detections (none in these few episodes, before its baseline is set).
         assert result["detections"] == []
         # The series the detector saw: G's error on each dual-phase episode, at that episode's env step,

@@ -51,13 +51,14 @@ def assert_equal_states(first, second, where="state"):
         assert first == second, where
 
 
-@pytest.mark.parametrize("variant", ["winflownets", "cflownets", "winflownets_v2"])
-def test_save_load_continue_equals_training_straight_through(tmp_path, variant):
+@pytest.mark.parametrize("changes", [{"variant": "winflownets"}, {"variant": "cflownets"},
+                                     {"variant": "winflownets_v2"}, {"flow_beta_tuning": True, "flow_beta_lr": 0.01}])
+def test_save_load_continue_equals_training_straight_through(tmp_path, changes):
     """N episodes, save, load into a new agent, M more == N + M straight: every tensor, array and counter.
 
     The buffer capacity (180) is below the 8 x 50 transitions, so the ring has wrapped by the end.
     """
-    config = SMALL.replace(variant=variant)
+    config = SMALL.replace(**changes)
     straight = WINFlowNetsAgent(config, 10, 2)
     train(straight, range(8))
 
@@ -69,6 +70,8 @@ def test_save_load_continue_equals_training_straight_through(tmp_path, variant):
     resumed = WINFlowNetsAgent.load(path)
     train(resumed, range(3, 8))
     assert resumed.phase == "dual" and resumed.flow_updates > 0
+    if config.flow_beta_tuning:
+        assert resumed.flow_beta != config.flow_beta
     assert_equal_states(snapshot(resumed), snapshot(straight))
 
 

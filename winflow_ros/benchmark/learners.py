@@ -126,10 +126,11 @@ class FlowNetsLearner:
 
     def extra_counters(self) -> dict[str, Any]:
         """Also the sampled return: mean dense return of the last SAMPLED_EPISODES dual-phase training
-        episodes (null when there were none)."""
+        episodes (null when there were none), and the flow_beta F ends at (the tuned one with flow_beta_tuning)."""
         returns = list(self._sampled_returns)
         return {"pretrain_env_steps": self.agent.pretrain_env_steps, "final_phase": self.agent.phase,
-                "sampled_return": float(np.mean(returns)) if returns else None, "sampled_episodes": len(returns)}
+                "sampled_return": float(np.mean(returns)) if returns else None, "sampled_episodes": len(returns),
+                "flow_beta": self.agent.flow_beta}
 
 
 def sb3_default_buffer_size(algorithm: type[BaseAlgorithm]) -> int:

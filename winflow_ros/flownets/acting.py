@@ -74,15 +74,14 @@ class FlowActor:
     def __init__(self, agent: ActingSource, seed: np.random.SeedSequence) -> None:
         self._generator = torch.Generator().manual_seed(torch_seed(seed))
         self._action_dim = agent.action_dim
-        self._candidates = agent.config.candidate_actions
         self.sync_from(agent)
 
     def sync_from(self, agent: ActingSource) -> None:
-        """Take the agent's current flow network and phase."""
+        """Take the agent's current flow network, phase and candidate count."""
         flow = copy.deepcopy(agent.flow)
         flow.requires_grad_(False)
         self._flow, self._uniform, self._scale = flow, agent.acts_uniformly, agent.sampling_scale
-        self._precision = agent.precision
+        self._candidates, self._precision = agent.config.candidate_actions, agent.precision
 
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
         """As WINFlowNetsAgent.act, with the network of the last sync_from."""

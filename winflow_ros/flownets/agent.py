@@ -26,6 +26,7 @@ from winflow_ros.flownets.flow_update import FlowUpdate
 from winflow_ros.flownets.networks import FlowEnsemble, FlowNetwork, RetrievalNetwork, flow_network, resolve_precision
 from winflow_ros.flownets.phases import VARIANT_TABLE, PhaseSchedule
 from winflow_ros.flownets.retrieval_update import RetrievalUpdate
+from winflow_ros.flownets.temperature import BetaTuner
 from winflow_common.validation import finite_vector
 
 _ACTOR_STREAM = 1_000
@@ -55,7 +56,8 @@ class WINFlowNetsAgent(Checkpointable):
         self.precision = resolve_precision(config.matmul_precision)
         self.state_dim = state_dim
         self.action_dim = action_dim
-        init_seed, act_seed, eval_seed, replay_seed = np.random.SeedSequence(config.seed).spawn(4)
+        # spawn(5)'s first four children are spawn(4)'s: the tuner's stream leaves the others as they were.
+        init_seed, act_seed, eval_seed, replay_seed, beta_seed = np.random.SeedSequence(config.seed).spawn(5)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(torch_seed(init_seed))
             flow = flow_network(state_dim, action_dim, config.flow_hidden, config.flow_layers, config.flow_heads,
@@ -91,6 +93,8 @@ class WINFlowNetsAgent(Checkpointable):
         # Fault detection on G's error and the reaction to it (adaptation.py).
         self.monitor = FaultMonitor(detector_settings(config))
         self.last_detection: dict[str, Any] | None = None  # what the last end_episode() detected, if anything
+        # flow_beta tuned to a target entropy of the sampler (temperature.py), or None: flow_beta as configured.
+        self.beta_tuner = BetaTuner(config.flow_beta, beta_seed) if config.flow_beta_tuning else None
 
     # ----------------------------------------------------------------- state
     @property
@@ -107,6 +111,11 @@ class WINFlowNetsAgent(Checkpointable):
         if fixed:
             raise ValueError(f"{', '.join(fixed)} cannot change on a built agent (only {', '.join(sorted(RUNTIME_FIELDS))})")
         self._config = config
+
+    @property
+    def flow_beta(self) -> float:
+        """The inverse temperature F trains and samples at: the tuned one, or config.flow_beta."""
+        return self.config.flow_beta if self.beta_tuner is None else self.beta_tuner.beta
 
     @property
     def flow(self) -> FlowNetwork | FlowEnsemble:
@@ -184,7 +193,8 @@ class WINFlowNetsAgent(Checkpointable):
     @property
     def sampling_scale(self) -> float:
         """The log-flow scale of training actions (log_flow_scale, widened while reacting to a fault)."""
-        return self.monitor.sampling_scale(self.config, log_flow_scale(self.config), self.env_steps)
+        scale = log_flow_scale(self.config) if self.beta_tuner is None else self.beta_tuner.beta
+        return self.monitor.sampling_scale(self.config, scale, self.env_steps)
 
     def make_actor(self) -> FlowActor:
         """An independent actor (own copy of F, own seeded generator); refresh it with actor.sync_from(agent)."""
@@ -232,7 +242,9 @@ class WINFlowNetsAgent(Checkpointable):
 
         Returns {"flow_loss", "retrieval_loss", "retrieval_lr"}: mean losses of this episode's updates,
         None for a network that did not train; retrieval_lr is the learning rate G trained with in this
-        episode (its current one when it did not train).
+        episode (its current one when it did not train). With flow_beta_tuning a dual-phase episode
+        also gives "flow_beta" (the one F trained with) and "sampler_entropy" (its entropy on the
+        episode's states, before the tuner's step).
         """
         losses: dict[str, float | None] = {"flow_loss": None, "retrieval_loss": None}
         self._episode_ended = False
@@ -250,7 +262,13 @@ class WINFlowNetsAgent(Checkpointable):
         self.last_detection = self.monitor.test_episode(
             self.retrieval, self.flow_buffer, episode_length, self.env_steps, config, self.precision)
         plan = self.monitor.plan(config, self.env_steps, self.flow_buffer.size)
+        tuned: dict[str, float] = {}
+        if self.beta_tuner is not None:
+            obs, _, _ = self.flow_buffer.last_transitions(episode_length)
+            tuned["flow_beta"] = self.beta_tuner.beta
+            tuned["sampler_entropy"] = self.beta_tuner.update(self.flow, obs, self.action_dim, config, self.precision)
+            config = config.replace(flow_beta=tuned["flow_beta"])
         losses["flow_loss"] = self.flow_update.train(plan.flow_updates, config, plan, self.retrieval)
         if not self.retrieval_update.frozen:
             losses["retrieval_loss"] = self.retrieval_update.train(plan.retrieval_updates, config, plan)
-        return {**losses, "retrieval_lr": self.retrieval_lr}
+        return {**losses, "retrieval_lr": self.retrieval_lr, **tuned}

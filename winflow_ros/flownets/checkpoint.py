@@ -34,6 +34,7 @@ if TYPE_CHECKING:
     from winflow_ros.flownets.flow_update import FlowUpdate
     from winflow_ros.flownets.phases import PhaseSchedule
     from winflow_ros.flownets.retrieval_update import RetrievalUpdate
+    from winflow_ros.flownets.temperature import BetaTuner
 
 MAGIC = b"WINFLOWNETS-CKPT"
 FORMAT_VERSION = 1
@@ -119,6 +120,7 @@ class Checkpointable:
     retrieval_buffer: EpisodeReplayBuffer
     phases: PhaseSchedule
     monitor: FaultMonitor
+    beta_tuner: BetaTuner | None
     env_steps: int
     episodes: int
     pretrain_env_steps: int
@@ -150,6 +152,7 @@ class Checkpointable:
             "training": self._training,
             "episode_ended": self._episode_ended,
             "monitor": self.monitor.state_dict(),
+            "beta_tuner": None if self.beta_tuner is None else self.beta_tuner.state_dict(),
             "counters": {
                 "env_steps": self.env_steps, "episodes": self.episodes, "pretrain_env_steps": self.pretrain_env_steps,
                 "flow_updates": self.flow_update.updates, "retrieval_updates": self.retrieval_update.updates,
@@ -198,6 +201,8 @@ class Checkpointable:
         self._training = bool(state["training"])
         self._episode_ended = bool(state["episode_ended"])
         self.monitor.load_state_dict(state["monitor"], self.retrieval_update.retrieval)
+        if self.beta_tuner is not None:  # a config with flow_beta_tuning was saved by code that writes its state
+            self.beta_tuner.load_state_dict(state["beta_tuner"])
         counters = state["counters"]
         self.env_steps = int(counters["env_steps"])
         self.episodes = int(counters["episodes"])

@@ -28,6 +28,7 @@ RUNTIME_FIELDS = frozenset({
     "flow_batch_episodes", "flow_updates_per_episode", "retrieval_batch_size", "retrieval_updates_per_episode",
     "flow_beta", "discount", "target_update_rate", "control_cost", "flow_batch", "flow_batch_size", "inflow_edges",
     "outflow_actions", "outflow_local_actions", "outflow_local_width", "outflow_refine_actions", "flow_nstep",
+    "flow_target_entropy", "flow_beta_lr", "candidate_actions",
     "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_target_rate", "adapt_retrieval_updates",
     "adapt_retrieval_recent_fraction", "adapt_replace_stale_edges", "adapt_sampling_temperature",
     "adapt_flow_updates_per_episode",
@@ -58,7 +59,7 @@ class _Rule:
         number = "{:d}" if self.kind is int else "{:g}"
         low = "-inf" if self.low is None else number.format(self.low)
         high = "inf" if self.high is None else number.format(self.high)
-        return f"{name} in {'(' if self.low_open else '['}{low}, {high}{']' if self.high is not None else ')'}"
+        return f"{name} in {'(' if self.low_open or self.low is None else '['}{low}, {high}{']' if self.high is not None else ')'}"
 
     def check(self, name: str, value: Any) -> Any:
         """The value in its canonical type (an int is accepted for a float), or ValueError naming the field."""
@@ -124,6 +125,12 @@ class WINFlowNetsConfig:
         help="exp_return: R(tau) = exp(flow_beta * discounted return) | exp_dense | sparse_terminal")
     flow_beta: float = _positive(100.0, section=_FLOW_REWARD,
         help="exp_return: inverse temperature; log F = flow_beta * F's output (reward units)")
+    flow_beta_tuning: bool = _field(False, _Rule(bool), section=_FLOW_REWARD, probe=True,
+        help="exp_return: tune beta (from flow_beta) to flow_target_entropy of the sampler, as SAC tunes its temperature")
+    flow_target_entropy: float = _field(-1.0, _Rule(float, None, math.log(2.0)), section=_FLOW_REWARD, probe=True,
+        help="flow_beta_tuning: the sampler's differential entropy per action dimension, nats (SAC: -1; uniform: log 2)")
+    flow_beta_lr: float = _positive(3e-4, 1.0, section=_FLOW_REWARD, probe=True,
+        help="flow_beta_tuning: step on log beta per env step and nat of entropy above the target")
     discount: float = _positive(0.99, 1.0, section=_FLOW_REWARD,
         help="exp_return: gamma; < 1 bootstraps through the 50-step time limit")
     target_update_rate: float = _positive(0.005, 1.0, section=_FLOW_REWARD,
@@ -240,6 +247,8 @@ class WINFlowNetsConfig:
             raise ValueError("flow_heads > 1 and flow_nstep > 1 need flow_reward 'exp_return' (the soft flow-matching loss)")
         if self.outflow_refine_actions and self.outflow_local_actions:
             raise ValueError("outflow_refine_actions and outflow_local_actions exclude each other (two estimates of the soft value)")
+        if self.flow_beta_tuning and not FLOW_LOSSES[self.flow_reward].soft:
+            raise ValueError("flow_beta_tuning needs flow_reward 'exp_return' (flow_beta is its inverse temperature)")
         if self.flow_nstep > 1 and self.flow_batch != "transitions":
             raise ValueError("flow_nstep > 1 needs flow_batch 'transitions'")
         if self.retrieval_lr_start > self.retrieval_lr:
