@@ -6,7 +6,7 @@ Run from the repository root:
   .venv/bin/python bench/bench_learning.py memory [--save-to /tmp/mem.ckpt]
   .venv/bin/python bench/bench_learning.py compare --steps 20000 --eval-every 2000 --seeds 0 1 2 \
       --config default: --config bigger_batch_K:flow_batch_episodes=16,flow_actions=99
-  .venv/bin/python bench/bench_learning.py agents results/normal/runs/*/agent-*.ckpt [--episodes 20]
+  .venv/bin/python bench/bench_learning.py agents results/normal/runs/*/agent-*.ckpt [--episodes 20] [--candidates M]
   .venv/bin/python bench/bench_learning.py precision [results/normal/runs/*/agent-*.ckpt]
   .venv/bin/python bench/bench_learning.py curves CURVES.json ... [--reference NAME] [--merge NEW=OLD1,OLD2]
   .venv/bin/python bench/bench_learning.py all        (throughput, latency, memory)
@@ -19,7 +19,8 @@ the choice of M), p50/p99. memory: peak RSS of a process that fills a 1M-transit
 trains from it (getrusage maxrss, in a child process so nothing else is counted). compare: learning
 curves of named configs (default + field=value changes) over seeds, evaluated on the dense return,
 with the sampled training episodes' return beside the greedy one. agents: greedy and sampled
-returns of saved agents on the evaluation episodes. curves: compare's table again, from the curves
+returns of saved agents on the evaluation episodes (at their M or another), and the sampler's
+differential entropy on their greedy states (against SAC's target of -dim(A)). curves: compare's table again, from the curves
 that compare runs wrote (--out), several rounds together. precision: what `matmul_precision: bf16` computes
 on this CPU, against float32 and against factors really rounded to bfloat16, on F's log-flows over
 the M candidates and on a gradient (saved agents, or a fresh one).
