@@ -46,8 +46,8 @@ def test_a_saved_agent_fits_with_the_nodes_runtime_fields_and_training(tmp_path)
 def test_a_checkpoint_with_other_fixed_fields_is_refused_naming_them(tmp_path):
     checkpoints, _ = make_checkpoints(tmp_path / "policy.ckpt")
     path = checkpoints.save(trained_agent(0))
-    with pytest.raises(CheckpointError, match="candidate_actions: checkpoint 32, node 64"):
-        fitting_agent(path, TINY.replace(candidate_actions=64), training=True)
+    with pytest.raises(CheckpointError, match="flow_hidden: checkpoint 128, node 64"):
+        fitting_agent(path, TINY.replace(flow_hidden=64), training=True)
 
 
 def test_the_periodic_checkpoint_comes_every_n_trained_episodes_only(tmp_path):
