@@ -51,7 +51,6 @@ from winflow_ros.env import task  # noqa: E402
 from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.analysis.metrics import SAMPLED_EPISODES  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
-from winflow_ros.flownets.acting import log_flow_scale  # noqa: E402
 from winflow_ros.flownets.networks import NATIVE_BF16_FLAGS, cpu_flags, matmul_precision, resolve_precision  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
@@ -257,7 +256,7 @@ def rounded_to_bf16(flow: torch.nn.Module) -> torch.nn.Module:
 def precision_figures(agent: WINFlowNetsAgent, states: torch.Tensor) -> dict[str, float]:
     """bf16 mode and emulated bf16 rounding against float32: log-flow errors in nats (x the sampler's
     scale) over M candidates per state, argmax agreement, and a gradient's relative error."""
-    scale, candidates = log_flow_scale(agent.config), agent.config.candidate_actions
+    scale, candidates = agent.sampling_scale, agent.config.candidate_actions  # the tuned beta, if tuned
     generator = torch.Generator().manual_seed(0)
     actions = torch.rand((states.shape[0], candidates, ACTION_DIM), generator=generator) * 2.0 - 1.0
     emulated = rounded_to_bf16(agent.flow)

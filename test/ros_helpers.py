@@ -107,6 +107,18 @@ def child_pids(parent: int) -> list[int]:
     return found
 
 
+def pool_workers(parent: int) -> list[int]:
+    """Pids of the multiprocessing spawn workers `parent` runs (not its resource tracker)."""
+    found = []
+    for pid in child_pids(parent):
+        try:
+            if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                found.append(pid)
+        except (FileNotFoundError, ProcessLookupError):  # gone meanwhile
+            continue
+    return found
+
+
 # ---- rclpy side of the tests (imported lazily: the helpers above need no ROS) ----------------
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from ros_helpers import alive, child_pids, wait_until
+from ros_helpers import alive, pool_workers, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -22,16 +22,11 @@ def test_a_killed_comparison_leaves_no_worker_training(tmp_path):
     workers: list[int] = []
     driver = subprocess.Popen(command, cwd=tmp_path, env=dict(os.environ), stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
-
-    def training_workers() -> list[int]:
-        return [pid for pid in child_pids(driver.pid)
-                if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
-
     try:
-        wait_until(lambda: driver.poll() is not None or len(training_workers()) == 2, timeout=120,
+        wait_until(lambda: driver.poll() is not None or len(pool_workers(driver.pid)) == 2, timeout=120,
                    what="the comparison's two workers")
         assert driver.poll() is None, "the comparison exited before its workers trained"
-        workers += training_workers()
+        workers += pool_workers(driver.pid)
         driver.kill()
         driver.wait(timeout=10)
         wait_until(lambda: not any(alive(pid) for pid in workers), timeout=20,

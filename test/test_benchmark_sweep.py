@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from ros_helpers import alive, child_pids, wait_until
+from ros_helpers import alive, pool_workers, wait_until
 from winflow_ros.benchmark import cli
 from winflow_ros.benchmark.results import EVAL_COLUMNS, records_from_csv
 
@@ -198,8 +198,7 @@ def test_a_killed_sweep_leaves_no_worker_training(tmp_path):
         while "normal 0/100000" not in log.read_text():  # the worker trains
             assert driver.poll() is None and time.monotonic() < deadline, log.read_text()
             time.sleep(0.1)
-        workers += [pid for pid in child_pids(driver.pid)
-                    if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        workers += pool_workers(driver.pid)
         assert len(workers) == 1
         driver.kill()
         driver.wait(timeout=10)
