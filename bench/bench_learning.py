@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import copy
 import json
 import math
@@ -39,6 +40,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -87,21 +89,30 @@ def parse_config(spec: str) -> tuple[str, WINFlowNetsConfig]:
 
 # ------------------------------------------------------------------------------------ throughput
 class Rate:
-    """Env steps per wall second and per CPU second of this (single-threaded) process over one measurement.
+    """Env steps per wall second and per CPU second of this (single-threaded) process, summed over
+    the measured stretches of one learner.
 
     Beside other processes the wall rate is what the OS left this one; the CPU rate is the work itself,
     so ratios of CPU rates compare two learners fairly on a loaded machine (this project's usual case).
     """
 
     def __init__(self) -> None:
-        self._started_wall, self._started_cpu = time.perf_counter(), time.process_time()
-        self.wall = self.cpu = 0.0
+        self.steps, self.wall_s, self.cpu_s = 0, 0.0, 0.0
 
-    def stop(self, steps: int) -> Rate:
-        """The rates of `steps` env steps since this Rate was made."""
-        self.wall = steps / (time.perf_counter() - self._started_wall)
-        self.cpu = steps / (time.process_time() - self._started_cpu)
-        return self
+    def measure(self, advance: Callable[[int], int], steps: int) -> None:
+        """Time advance(steps) (which returns the env steps it took) and add it."""
+        wall, cpu = time.perf_counter(), time.process_time()
+        self.steps += advance(steps)
+        self.wall_s += time.perf_counter() - wall
+        self.cpu_s += time.process_time() - cpu
+
+    @property
+    def wall(self) -> float:
+        return self.steps / self.wall_s
+
+    @property
+    def cpu(self) -> float:
+        return self.steps / self.cpu_s
 
     def __truediv__(self, other: Rate) -> tuple[float, float]:
         return self.wall / other.wall, self.cpu / other.cpu
@@ -110,50 +121,55 @@ class Rate:
         return f"{self.wall:8.1f} env steps/s ({self.cpu:.1f} per CPU second)"
 
 
-def flow_steps_per_second(config: WINFlowNetsConfig, steps: int, seed: int) -> Rate:
-    """Rate of run_episode (acting, storing, every update) over about `steps` steps."""
+def flow_stepper(config: WINFlowNetsConfig, seed: int, warmup: int | None = None) -> Callable[[int], int]:
+    """advance(steps) of an agent on its env: whole episodes until `steps` more env steps (every update
+    included). With warmup, a warm-up of that many steps (not timed) first fills the buffer, so the
+    stepper measures the dual phase."""
     env = make_env(seed=seed)
-    agent = WINFlowNetsAgent(config, STATE_DIM, ACTION_DIM)
-    start_phase = agent.phase
-    rate, begin = Rate(), agent.env_steps
-    while agent.env_steps - begin < steps:
-        run_episode(env, agent)
-        if agent.phase != start_phase:  # measure one phase only
-            raise RuntimeError(f"phase changed from {start_phase} to {agent.phase} during the measurement")
-    return rate.stop(agent.env_steps - begin)
+    agent = WINFlowNetsAgent(config if warmup is None else config.replace(warmup_steps=warmup), STATE_DIM, ACTION_DIM)
+    if warmup is not None:
+        while agent.phase != "dual":
+            run_episode(env, agent)
+    phase = agent.phase
+
+    def advance(steps: int) -> int:
+        begin = agent.env_steps
+        while agent.env_steps - begin < steps:
+            run_episode(env, agent)
+            if agent.phase != phase:  # measure one phase only
+                raise RuntimeError(f"phase changed from {phase} to {agent.phase} during the measurement")
+        return agent.env_steps - begin
+
+    return advance
 
 
-def dual_steps_per_second(config: WINFlowNetsConfig, warmup: int, steps: int, seed: int) -> Rate:
-    """Dual-phase rate: a short warm-up (not timed) fills the buffer, then `steps` timed dual steps."""
-    env = make_env(seed=seed)
-    agent = WINFlowNetsAgent(config.replace(warmup_steps=warmup), STATE_DIM, ACTION_DIM)
-    while agent.phase != "dual":
-        run_episode(env, agent)
-    rate, begin = Rate(), agent.env_steps
-    while agent.env_steps - begin < steps:
-        run_episode(env, agent)
-    return rate.stop(agent.env_steps - begin)
-
-
-def sac_steps_per_second(steps: int, seed: int) -> Rate:
-    """SB3 SAC, default hyperparameters: its rate after learning_starts (all its updates)."""
+def sac_stepper(seed: int, precision: str | None = None) -> Callable[[int], int]:
+    """SB3 SAC with its default hyperparameters past learning_starts, and advance(steps): `steps` more
+    env steps with every update (learn() resumed; the episode in progress goes on). precision: the
+    matrix-product precision of its steps (None: PyTorch's default)."""
     from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class Clock(BaseCallback):
-        def __init__(self, learning_starts: int) -> None:
-            super().__init__()
-            self.learning_starts, self.rate = learning_starts, Rate()
-
-        def _on_step(self) -> bool:
-            if self.num_timesteps == self.learning_starts:
-                self.rate = Rate()
-            return True
 
     model = SAC("MlpPolicy", make_env(seed=seed), seed=seed, device="cpu")
-    clock = Clock(model.learning_starts)
-    model.learn(total_timesteps=model.learning_starts + steps, callback=clock)
-    return clock.rate.stop(steps)
+    model.learn(total_timesteps=model.learning_starts)
+
+    def advance(steps: int) -> int:
+        begin = model.num_timesteps
+        with matmul_precision(precision) if precision else contextlib.nullcontext():
+            model.learn(total_timesteps=steps, reset_num_timesteps=False)
+        return model.num_timesteps - begin
+
+    return advance
+
+
+def interleaved_rates(steppers: dict[str, tuple[Callable[[int], int], int]], rounds: int) -> dict[str, Rate]:
+    """Each learner's rate (name: (advance, total steps)), measured in `rounds` stretches taken in turn
+    (A, B, C, A, B, C, ...), so a change of the machine's load or clock during the run falls on every
+    learner alike."""
+    rates = {name: Rate() for name in steppers}
+    for _ in range(rounds):
+        for name, (advance, steps) in steppers.items():
+            rates[name].measure(advance, max(1, steps // rounds))
+    return rates
 
 
 def bench_throughput(args: argparse.Namespace) -> None:
@@ -169,27 +185,32 @@ def bench_throughput(args: argparse.Namespace) -> None:
     precision = resolve_precision(config.matmul_precision)
     native = "yes" if NATIVE_BF16_FLAGS & cpu_flags() else "no"
     print(f"matmul_precision {config.matmul_precision} -> {precision} on this CPU (native bf16 products: {native})")
-    warm = flow_steps_per_second(config, args.warmup_steps, seed=0)
+    warm = Rate()
+    warm.measure(flow_stepper(config, seed=0), args.warmup_steps)
     print(f"  WINFlowNets warm-up phase : {warm} over {args.warmup_steps} steps")
-    dual = dual_steps_per_second(config, warmup=1000, steps=args.dual_steps, seed=0)
-    print(f"  WINFlowNets dual phase    : {dual} over {args.dual_steps} steps (target: 1.5x SB3 SAC)")
-    sac = sac_steps_per_second(args.sac_steps, seed=0)
-    print(f"  SB3 SAC (defaults)        : {sac} over {args.sac_steps} steps after learning_starts")
-    print("  ratio dual / SAC          : {:8.2f} (per CPU second {:.2f})".format(*dual / sac))
     # The other precision on this CPU: what `auto` chose against (docs/benchmarks.md, "Precision by CPU").
     other = "ieee" if precision == "bf16" else "bf16"
-    alternative = dual_steps_per_second(config.replace(matmul_precision=other), warmup=1000, steps=args.dual_steps, seed=0)
-    print("  WINFlowNets dual, {:4s}   : {}; ratio to SAC {:.2f} (per CPU second {:.2f})".format(
-        other, alternative, *alternative / sac))
-    for name, candidate in map(parse_config, args.config or []):
-        rate = dual_steps_per_second(candidate, warmup=1000, steps=args.dual_steps, seed=0)
-        print("  WINFlowNets dual, {:8s}: {}; ratio to SAC {:.2f} (per CPU second {:.2f})".format(name, rate, *rate / sac))
+    flows = {"dual": config, other: config.replace(matmul_precision=other)}
+    flows.update(parse_config(spec) for spec in args.config or [])
+    steppers = {name: (flow_stepper(candidate, seed=0, warmup=1000), args.dual_steps)
+                for name, candidate in flows.items()}
+    steppers["SAC"] = (sac_stepper(seed=0), args.sac_steps)
     if precision == "bf16":
         # The same reduced-precision matrix products given to SAC: how much of the ratio is that setting.
-        with matmul_precision("bf16"):
-            sac_same = sac_steps_per_second(args.sac_steps, seed=0)
+        steppers["SAC bf16"] = (sac_stepper(seed=0, precision="bf16"), args.sac_steps)
+    print(f"  measured in {args.rounds} rounds, each learner in turn ({args.dual_steps} dual steps per config, "
+          f"{args.sac_steps} SAC steps after learning_starts)")
+    rates = interleaved_rates(steppers, args.rounds)
+    sac = rates["SAC"]
+    print(f"  WINFlowNets dual phase    : {rates['dual']} (target: 1.5x SB3 SAC)")
+    print(f"  SB3 SAC (defaults)        : {sac}")
+    print("  ratio dual / SAC          : {:8.2f} (per CPU second {:.2f})".format(*rates["dual"] / sac))
+    for name in list(flows)[1:]:
+        print("  WINFlowNets dual, {:8s}: {}; ratio to SAC {:.2f} (per CPU second {:.2f})".format(
+            name, rates[name], *rates[name] / sac))
+    if "SAC bf16" in rates:
         print("  SB3 SAC, bf16 matmuls     : {}; ratio at equal precision {:.2f} (per CPU second {:.2f})".format(
-            sac_same, *dual / sac_same))
+            rates["SAC bf16"], *rates["dual"] / rates["SAC bf16"]))
 
 
 # ------------------------------------------------------------------------------------ latency
@@ -541,6 +562,7 @@ def main() -> None:
         sub.add_argument("--warmup-steps", type=int, default=1000)
         sub.add_argument("--dual-steps", type=int, default=3000)
         sub.add_argument("--sac-steps", type=int, default=3000)
+        sub.add_argument("--rounds", type=int, default=6, help="stretches per learner, taken in turn")
         sub.add_argument("--config", action="append",
                          help="name:field=value,...: also the dual rate of that config (throughput)")
     for sub in (latency, every):

@@ -80,9 +80,12 @@ outflow_refine_actions: 0       # exp_return: child actions in the box around th
 # networks (ReLU MLPs)
 flow_heads: 1                   # exp_return: members of F; the flow is their minimum (2: clipped double estimates)
 flow_layer_norm: false          # LayerNorm before every ReLU of F
+flow_weight_projection: false   # flow_layer_norm: after each F update, every layer feeding a LayerNorm back to its initial norm
 
 # optimisation (Adam)
 flow_nstep: 1                   # exp_return: outflow of s' from n - 1 stored steps of its episode, then F's soft value
+flow_recency: 1.0               # ERE's eta: F update k of K in an episode draws from the newest max(N eta^(1000 k / K), flow_recency_min) of N transitions (1: uniform)
+flow_recency_min: 5000          # ERE's c_min: the smallest recent window of F's batches (flow_recency < 1)
 
 # fault detection on G's error (CUSUM) and the reaction to a detection (docs/learning.md, "Adapting to faults")
 adapt_replace_stale_edges: false  # steps from before the change: G's retrieved parents instead of the observed edge

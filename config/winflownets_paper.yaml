@@ -34,6 +34,7 @@ flow_hidden: 128
 flow_layers: 2
 flow_heads: 1
 flow_layer_norm: false
+flow_weight_projection: false
 retrieval_hidden: 128
 retrieval_layers: 3
 matmul_precision: ieee          # full float32 (the preset reproduces the earlier runs bitwise)
@@ -46,6 +47,8 @@ flow_batch_size: 256            # (flow_batch: transitions only)
 flow_batch_episodes: 4
 flow_updates_per_episode: 4
 flow_nstep: 1
+flow_recency: 1.0
+flow_recency_min: 5000
 retrieval_batch_size: 256
 retrieval_updates_per_episode: 10
 

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from winflow_ros.flownets import FLOW_REWARDS, WINFlowNetsConfig
-from winflow_ros.flownets.adaptation import FaultMonitor, detector_settings
+from winflow_ros.flownets.adaptation import BatchPlan, FaultMonitor, detector_settings
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
+from winflow_ros.flownets.flow_update import FlowUpdate, emphasised_window
 from winflow_ros.flownets.losses import FLOW_LOSSES
 from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork
 from winflow_ros.flownets.phases import VARIANT_TABLE, PhaseSchedule
@@ -66,6 +67,58 @@ def test_retrieval_update_trains_counts_and_freezes():
     assert not all(torch.equal(a, b) for a, b in zip(before, update.retrieval.parameters()))
     update.freeze()
     assert update.frozen and not any(p.requires_grad for p in update.retrieval.parameters())
+
+
+def test_emphasised_replay_narrows_the_window_over_an_episodes_updates_and_keeps_its_floor():
+    windows = [emphasised_window(100_000, 0.996, 5_000, update, 100) for update in range(100)]
+    assert windows[0] == round(100_000 * 0.996 ** 10) and windows[-1] == 5_000
+    assert all(later <= earlier for earlier, later in zip(windows, windows[1:]))
+    assert emphasised_window(3_000, 0.996, 5_000, 99, 100) == 3_000   # never wider than the buffer
+    assert emphasised_window(100_000, 1.0, 5_000, 99, 100) == 100_000  # eta 1: the whole buffer
+
+
+def test_flow_batches_follow_the_emphasised_window_and_stay_uniform_without_it():
+    buffer = filled_buffer(100)  # obs[0] of a transition is its index: the newest is 99
+    plan = BatchPlan(0, 0.0, 0.0, False, 0.005, 10, 10)
+
+    def first_obs(config: WINFlowNetsConfig, update: int, seed: int = 0) -> np.ndarray:
+        flow_update = FlowUpdate(FlowNetwork(3, 1, 8, 1), 1e-3, buffer, np.random.default_rng(seed),
+                                 torch.Generator(), "ieee")
+        return flow_update._sample(config, plan, 1, update, 10).obs[:, 0, 0].numpy()
+
+    emphasised = WINFlowNetsConfig(flow_batch_size=500, flow_recency=0.995, flow_recency_min=20)
+    for update in range(10):
+        window = emphasised_window(100, 0.995, 20, update, 10)
+        drawn = first_obs(emphasised, update)
+        assert drawn.min() >= 100 - window and len(np.unique(drawn)) > window // 2
+    assert emphasised_window(100, 0.995, 20, 9, 10) == 20   # the last updates draw from the newest 20 only
+    uniform = first_obs(WINFlowNetsConfig(flow_batch_size=500), 9)
+    expected = buffer.sample_steps(500, np.random.default_rng(0)).obs[:, 0, 0]
+    assert np.array_equal(uniform, expected)   # flow_recency 1: exactly the uniform sampler's stream
+
+
+def test_weight_projection_keeps_each_layer_norms_input_layer_at_its_initial_norm_and_f_unchanged():
+    buffer = filled_buffer(100)
+    config = WINFlowNetsConfig(flow_layer_norm=True, flow_weight_projection=True, flow_batch_size=32, flow_lr=0.05)
+    flow = FlowNetwork(3, 1, 8, 2, layer_norm=True)
+    groups = flow.scale_free_groups()
+    assert [len(group) for group in groups] == [3, 2]   # the split first layer, then the hidden Linear
+    initial = [float(torch.sqrt(sum((p.detach() ** 2).sum() for p in group))) for group in groups]
+    update = FlowUpdate(flow, config.flow_lr, buffer, np.random.default_rng(0), torch.Generator().manual_seed(0), "ieee")
+    plan = BatchPlan(0, 0.0, 0.0, False, 0.005, 10, 10)
+    retrieval = RetrievalNetwork(3, 1, 8, 1)
+    state, action = torch.randn(64, 3), torch.rand(64, 1) * 2 - 1
+    update.train(20, config.replace(flow_weight_projection=False), plan, retrieval)   # the norms drift
+    drifted = [float(torch.sqrt(sum((p.detach() ** 2).sum() for p in group))) for group in groups]
+    assert max(abs(a - b) / b for a, b in zip(drifted, initial)) > 0.05
+    before = flow(state, action).detach()
+    update._project()
+    assert torch.allclose(flow(state, action), before, atol=1e-4)   # LayerNorm cancels the scale
+    update.train(20, config, plan, retrieval)
+    projected = [float(torch.sqrt(sum((p.detach() ** 2).sum() for p in group))) for group in groups]
+    assert projected == pytest.approx(initial, rel=1e-5)
+    with pytest.raises(ValueError, match="flow_weight_projection needs flow_layer_norm"):
+        WINFlowNetsConfig(flow_weight_projection=True)
 
 
 def test_the_reaction_widens_sampling_only_while_it_runs():

@@ -28,6 +28,7 @@ RUNTIME_FIELDS = frozenset({
     "flow_batch_episodes", "flow_updates_per_episode", "retrieval_batch_size", "retrieval_updates_per_episode",
     "flow_beta", "discount", "target_update_rate", "control_cost", "flow_batch", "flow_batch_size", "inflow_edges",
     "outflow_actions", "outflow_local_actions", "outflow_local_width", "outflow_refine_actions", "flow_nstep",
+    "flow_recency", "flow_recency_min",
     "flow_target_entropy", "flow_beta_lr", "candidate_actions",
     "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_target_rate", "adapt_retrieval_updates",
     "adapt_retrieval_recent_fraction", "adapt_replace_stale_edges", "adapt_sampling_temperature",
@@ -169,6 +170,8 @@ class WINFlowNetsConfig:
         help="exp_return: members of F; the flow is their minimum (2: clipped double estimates)")
     flow_layer_norm: bool = _field(False, _Rule(bool), section=_NETWORKS, probe=True,
         help="LayerNorm before every ReLU of F")
+    flow_weight_projection: bool = _field(False, _Rule(bool), section=_NETWORKS, probe=True,
+        help="flow_layer_norm: after each F update, every layer feeding a LayerNorm back to its initial norm")
     retrieval_hidden: int = _int(128, 1, 65_536, section=_NETWORKS,
         help="units per hidden layer of G")
     retrieval_layers: int = _int(3, 1, 16, section=_NETWORKS,
@@ -192,6 +195,10 @@ class WINFlowNetsConfig:
         help="F updates after each dual-phase episode")
     flow_nstep: int = _int(1, 1, 50, section=_OPTIMISATION, probe=True,
         help="exp_return: outflow of s' from n - 1 stored steps of its episode, then F's soft value")
+    flow_recency: float = _positive(1.0, 1.0, section=_OPTIMISATION, probe=True,
+        help="ERE's eta: F update k of K in an episode draws from the newest max(N eta^(1000 k / K), flow_recency_min) of N transitions (1: uniform)")
+    flow_recency_min: int = _int(5_000, 1, section=_OPTIMISATION, probe=True,
+        help="ERE's c_min: the smallest recent window of F's batches (flow_recency < 1)")
     retrieval_batch_size: int = _int(256, 1, 1_000_000, section=_OPTIMISATION,
         help="transitions per G update")
     retrieval_updates_per_episode: int = _int(10, 0, 10_000, section=_OPTIMISATION,
@@ -245,6 +252,8 @@ class WINFlowNetsConfig:
             raise ValueError(f"detector_drift must be below 3 (the CUSUM's z clip), got {self.detector_drift:g}")
         if not FLOW_LOSSES[self.flow_reward].soft and (self.flow_heads > 1 or self.flow_nstep > 1):
             raise ValueError("flow_heads > 1 and flow_nstep > 1 need flow_reward 'exp_return' (the soft flow-matching loss)")
+        if self.flow_weight_projection and not self.flow_layer_norm:
+            raise ValueError("flow_weight_projection needs flow_layer_norm (without it the scale of a layer is not free)")
         if self.outflow_refine_actions and self.outflow_local_actions:
             raise ValueError("outflow_refine_actions and outflow_local_actions exclude each other (two estimates of the soft value)")
         if self.flow_beta_tuning and not FLOW_LOSSES[self.flow_reward].soft:

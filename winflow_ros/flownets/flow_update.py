@@ -14,6 +14,17 @@ from winflow_ros.flownets.losses.batch import FlowBatch
 from winflow_ros.flownets.networks import FlowEnsemble, FlowNetwork, RetrievalNetwork, matmul_precision
 
 
+def emphasised_window(filled: int, eta: float, smallest: int, update: int, updates: int) -> int:
+    """ERE's window (Wang and Ross 2019): update k of K after an episode draws from the newest
+    max(N eta^(1000 (k + 1) / K), c_min) of N transitions, so the later updates of an episode
+    emphasise recent data while every update still sees at least the newest c_min."""
+    return min(filled, max(round(filled * eta ** (1000.0 * (update + 1) / updates)), smallest))
+
+
+def _norm(group: list[torch.nn.Parameter]) -> float:
+    return float(torch.sqrt(sum((parameter.detach() ** 2).sum() for parameter in group)))
+
+
 class FlowUpdate:
     """F, its Polyak copy (exp_return's outflow side, never trained by gradient) and F's optimiser."""
 
@@ -25,15 +36,26 @@ class FlowUpdate:
         self.buffer = buffer
         self._replay_rng, self._loss_rng, self._precision = replay_rng, loss_rng, precision
         self.updates = 0
+        # flow_weight_projection: each scale-free group's norm at initialisation (F is built from the seed,
+        # so an agent restored from a checkpoint gets the same norms).
+        self._projection = [(group, _norm(group)) for module in flow.modules() if isinstance(module, FlowNetwork)
+                            for group in module.scale_free_groups()]
 
-    def _sample(self, config: Any, plan: BatchPlan, outflow_steps: int) -> FlowBatch:
+    def _sample(self, config: Any, plan: BatchPlan, outflow_steps: int, update: int, updates: int) -> FlowBatch:
         if config.flow_batch == "episodes":
             batch = self.buffer.sample_episodes(config.flow_batch_episodes, self._replay_rng)
-        else:
-            recent_count = round(plan.recent_fraction * config.flow_batch_size) if plan.recent_window else 0
+        elif plan.recent_window and (plan.recent_fraction or plan.replace_stale_edges):
+            recent_count = round(plan.recent_fraction * config.flow_batch_size)
             batch = self.buffer.sample_steps(
                 config.flow_batch_size, self._replay_rng, plan.recent_window, recent_count, outflow_steps,
             )
+        elif config.flow_recency < 1.0:
+            window = emphasised_window(self.buffer.size, config.flow_recency, config.flow_recency_min, update, updates)
+            batch = self.buffer.sample_steps(
+                config.flow_batch_size, self._replay_rng, window, config.flow_batch_size, outflow_steps,
+            )
+        else:
+            batch = self.buffer.sample_steps(config.flow_batch_size, self._replay_rng, nstep=outflow_steps)
         return FlowBatch.from_numpy(batch)
 
     def train(self, updates: int, config: Any, plan: BatchPlan, retrieval: RetrievalNetwork) -> float | None:
@@ -46,12 +68,15 @@ class FlowUpdate:
         drop_stale_observed = bool(plan.recent_window and plan.replace_stale_edges)
         total = 0.0
         with matmul_precision(self._precision):
-            for _ in range(updates):
-                loss = flow_loss.loss(self.flow, self.target_flow, retrieval, self._sample(config, plan, outflow_steps),
+            for update in range(updates):
+                batch = self._sample(config, plan, outflow_steps, update, updates)
+                loss = flow_loss.loss(self.flow, self.target_flow, retrieval, batch,
                                       config, drop_stale_observed, self._loss_rng)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
+                if config.flow_weight_projection:
+                    self._project()
                 if polyak:
                     with torch.no_grad():
                         for target, online in zip(self.target_flow.parameters(), self.flow.parameters()):
@@ -59,6 +84,16 @@ class FlowUpdate:
                 total += float(loss.detach())
         self.updates += updates
         return total / updates
+
+    @torch.no_grad()
+    def _project(self) -> None:
+        """Scale each group back to its initial norm: F computes the same function (its LayerNorm cancels
+        the scale), and the step an Adam update makes relative to the weights stays what it was at the
+        start, where growing weights would shrink it (Lyle et al. 2024, normalise-and-project)."""
+        for group, norm in self._projection:
+            factor = norm / _norm(group)
+            for parameter in group:
+                parameter.mul_(factor)
 
     def state_dict(self) -> dict[str, Any]:
         return {"flow": self.flow.state_dict(), "target_flow": self.target_flow.state_dict(),

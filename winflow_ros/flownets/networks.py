@@ -111,6 +111,18 @@ class _PairMLP(nn.Module):
         body += [nn.ReLU(), nn.Linear(hidden, out_dim)]
         self.body = nn.Sequential(*body)
 
+    def scale_free_groups(self) -> list[list[nn.Parameter]]:
+        """The parameters whose joint scale a LayerNorm cancels: each layer feeding one (the split first
+        layer's two parts together). Empty without LayerNorm."""
+        groups: list[list[nn.Parameter]] = []
+        previous: list[nn.Parameter] = [self.state_in.weight, self.state_in.bias, self.action_in.weight]
+        for layer in self.body:
+            if isinstance(layer, nn.LayerNorm):
+                groups.append(previous)
+            elif isinstance(layer, nn.Linear):
+                previous = [layer.weight, layer.bias]
+        return groups
+
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         hidden = self.action_in(action)
         state_part = self.state_in(state)
