@@ -1,7 +1,7 @@
 """Speed, memory and learning figures of the WINFlowNets learning core (one CPU thread).
 
 Run from the repository root:
-  .venv/bin/python bench/bench_learning.py throughput [--dual-steps 3000] [--sac-steps 3000]
+  .venv/bin/python bench/bench_learning.py throughput [--dual-steps 3000] [--sac-steps 3000] [--rounds 6]
   .venv/bin/python bench/bench_learning.py latency [--calls 5000]
   .venv/bin/python bench/bench_learning.py memory [--save-to /tmp/mem.ckpt]
   .venv/bin/python bench/bench_learning.py compare --steps 20000 --eval-every 2000 --seeds 0 1 2 \
@@ -14,7 +14,8 @@ docs/learning.md has the commands and figures of the measurements it reports.
 
 throughput: env steps per second including every update, of the default config on ReacherFaultEnv,
 in warm-up and in dual training, beside SB3 SAC (default hyperparameters) measured in the same
-process after its learning_starts. latency: act() for one state at the default M (and other M for
+process after its learning_starts; the dual-phase learners and SAC are measured in --rounds turns
+(A, B, C, A, B, C, ...), so the machine's changing load falls on all of them alike. latency: act() for one state at the default M (and other M for
 the choice of M), p50/p99. memory: peak RSS of a process that fills a 1M-transition buffer and then
 trains from it (getrusage maxrss, in a child process so nothing else is counted). compare: learning
 curves of named configs (default + field=value changes) over seeds, evaluated on the dense return,
