@@ -15,8 +15,8 @@ docs/learning.md has the commands and figures of the measurements it reports.
 throughput: env steps per second including every update, of the default config on ReacherFaultEnv,
 in warm-up and in dual training, beside SB3 SAC (default hyperparameters) measured in the same
 process after its learning_starts; the dual-phase learners and SAC are measured in --rounds turns
-(A, B, C, A, B, C, ...), so the machine's changing load falls on all of them alike. latency: act() for one state at the default M (and other M for
-the choice of M), p50/p99. memory: peak RSS of a process that fills a 1M-transition buffer and then
+(A, B, C, A, B, C, ...), so the machine's changing load falls on all of them alike. latency: act()
+for one state at the default M (and other M for the choice of M), p50/p99. memory: peak RSS of a process that fills a 1M-transition buffer and then
 trains from it (getrusage maxrss, in a child process so nothing else is counted). compare: learning
 curves of named configs (default + field=value changes) over seeds, evaluated on the dense return,
 with the sampled training episodes' return beside the greedy one. agents: greedy and sampled

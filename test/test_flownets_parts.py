@@ -81,8 +81,8 @@ def test_flow_batches_follow_the_emphasised_window_and_stay_uniform_without_it()
     buffer = filled_buffer(100)  # obs[0] of a transition is its index: the newest is 99
     plan = BatchPlan(0, 0.0, 0.0, False, 0.005, 10, 10)
 
-    def first_obs(config: WINFlowNetsConfig, update: int, seed: int = 0) -> np.ndarray:
-        flow_update = FlowUpdate(FlowNetwork(3, 1, 8, 1), 1e-3, buffer, np.random.default_rng(seed),
+    def first_obs(config: WINFlowNetsConfig, update: int) -> np.ndarray:
+        flow_update = FlowUpdate(FlowNetwork(3, 1, 8, 1), 1e-3, buffer, np.random.default_rng(0),
                                  torch.Generator(), "ieee")
         return flow_update._sample(config, plan, 1, update, 10).obs[:, 0, 0].numpy()
 
@@ -97,25 +97,29 @@ def test_flow_batches_follow_the_emphasised_window_and_stay_uniform_without_it()
     assert np.array_equal(uniform, expected)   # flow_recency 1: exactly the uniform sampler's stream
 
 
+def group_norms(groups: list[list[torch.nn.Parameter]]) -> list[float]:
+    return [float(torch.sqrt(sum((parameter.detach() ** 2).sum() for parameter in group))) for group in groups]
+
+
 def test_weight_projection_keeps_each_layer_norms_input_layer_at_its_initial_norm_and_f_unchanged():
     buffer = filled_buffer(100)
     config = WINFlowNetsConfig(flow_layer_norm=True, flow_weight_projection=True, flow_batch_size=32, flow_lr=0.05)
     flow = FlowNetwork(3, 1, 8, 2, layer_norm=True)
     groups = flow.scale_free_groups()
     assert [len(group) for group in groups] == [3, 2]   # the split first layer, then the hidden Linear
-    initial = [float(torch.sqrt(sum((p.detach() ** 2).sum() for p in group))) for group in groups]
+    initial = group_norms(groups)
     update = FlowUpdate(flow, config.flow_lr, buffer, np.random.default_rng(0), torch.Generator().manual_seed(0), "ieee")
     plan = BatchPlan(0, 0.0, 0.0, False, 0.005, 10, 10)
     retrieval = RetrievalNetwork(3, 1, 8, 1)
     state, action = torch.randn(64, 3), torch.rand(64, 1) * 2 - 1
     update.train(20, config.replace(flow_weight_projection=False), plan, retrieval)   # the norms drift
-    drifted = [float(torch.sqrt(sum((p.detach() ** 2).sum() for p in group))) for group in groups]
+    drifted = group_norms(groups)
     assert max(abs(a - b) / b for a, b in zip(drifted, initial)) > 0.05
     before = flow(state, action).detach()
     update._project()
     assert torch.allclose(flow(state, action), before, atol=1e-4)   # LayerNorm cancels the scale
     update.train(20, config, plan, retrieval)
-    projected = [float(torch.sqrt(sum((p.detach() ** 2).sum() for p in group))) for group in groups]
+    projected = group_norms(groups)
     assert projected == pytest.approx(initial, rel=1e-5)
     with pytest.raises(ValueError, match="flow_weight_projection needs flow_layer_norm"):
         WINFlowNetsConfig(flow_weight_projection=True)
