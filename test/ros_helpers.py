@@ -312,7 +312,9 @@ class SimDriver:
         return list(self.call(self._parameter_client(node_name, "set_parameters"), request).results)
 
     def get_parameters(self, node_name: str, names: Sequence[str], timeout: float = 10.0,
-                       resend_every: float | None = None) -> dict[str, object]:
+                       resend_every: float = 2.0) -> dict[str, object]:
+        """GetParameters, sent again every resend_every s while unanswered: a reading is idempotent, and a
+        node that has just appeared can drop the reply to a request its reply writer had not yet matched."""
         from rcl_interfaces.srv import GetParameters
         from rclpy.parameter import parameter_value_to_python
 
