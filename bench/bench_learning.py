@@ -6,8 +6,11 @@ Run from the repository root:
   .venv/bin/python bench/bench_learning.py memory [--save-to /tmp/mem.ckpt]
   .venv/bin/python bench/bench_learning.py compare --steps 20000 --eval-every 2000 --seeds 0 1 2 \
       --config default: --config bigger_batch_K:flow_batch_episodes=16,flow_actions=99
+  .venv/bin/python bench/bench_learning.py greedy --steps 100000 --eval-every 2500 --seeds 0 1 2 \
+      --config avg:flow_layer_norm=true,flow_lr=0.002,greedy_average_rate=0.0001 [--jobs 3] [--out FILE]
   .venv/bin/python bench/bench_learning.py agents results/normal/runs/*/agent-*.ckpt [--episodes 20] [--candidates M]
   .venv/bin/python bench/bench_learning.py precision [results/normal/runs/*/agent-*.ckpt]
+  .venv/bin/python bench/bench_learning.py outflow AGENT.ckpt ... [--states 256]
   .venv/bin/python bench/bench_learning.py curves CURVES.json ... [--reference NAME] [--merge NEW=OLD1,OLD2]
   .venv/bin/python bench/bench_learning.py all        (throughput, latency, memory)
 docs/learning.md has the commands and figures of the measurements it reports.
@@ -19,12 +22,19 @@ process after its learning_starts; the dual-phase learners and SAC are measured 
 for one state at the default M (and other M for the choice of M), p50/p99. memory: peak RSS of a process that fills a 1M-transition buffer and then
 trains from it (getrusage maxrss, in a child process so nothing else is counted). compare: learning
 curves of named configs (default + field=value changes) over seeds, evaluated on the dense return,
-with the sampled training episodes' return beside the greedy one. agents: greedy and sampled
+with the sampled training episodes' return beside the greedy one. greedy: one training run per
+seed of a config with greedy_average_rate, its greedy policy evaluated at every point twice on the
+same episodes with the same candidate draws, from F and from the average of F's weights (the run
+is one, so the difference is the average's alone). agents: greedy and sampled
 returns of saved agents on the evaluation episodes (at their M or another), and the sampler's
 differential entropy on their greedy states (against SAC's target of -dim(A)). curves: compare's table again, from the curves
 that compare runs wrote (--out), several rounds together. precision: what `matmul_precision: bf16` computes
 on this CPU, against float32 and against factors really rounded to bfloat16, on F's log-flows over
-the M candidates and on a gradient (saved agents, or a fresh one).
+the M candidates and on a gradient (saved agents, or a fresh one). outflow: how well n child actions
+estimate the soft value of the outflow, (1/beta) log E_U exp(beta f_target(s', a')), on stored
+next states of saved agents, against a 128 x 128 grid over the action box: bias, noise and the
+spread of the per-state bias for n uniform actions (F's estimator) and for n actions stratified on
+a grid of cells (one uniform draw per cell), beside how narrow the peak of f over the actions is.
 """
 from __future__ import annotations
 
@@ -56,6 +66,7 @@ from winflow_ros.analysis.metrics import SAMPLED_EPISODES  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.networks import NATIVE_BF16_FLAGS, cpu_flags, matmul_precision, resolve_precision  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
+from winflow_ros.flownets.acting import select_action  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
 from winflow_ros.flownets.temperature import sampler_entropy  # noqa: E402
 from winflow_common.processes import die_with_parent  # noqa: E402
@@ -326,6 +337,51 @@ def bench_precision(args: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------ memory
+def _stratified_actions(states: int, rows: int, columns: int, generator: torch.Generator) -> torch.Tensor:
+    """One uniform action in each cell of a rows x columns grid over [-1, 1]^2, per state (states, rows x columns, 2)."""
+    cells = torch.cartesian_prod(torch.arange(rows), torch.arange(columns)).to(torch.float32)
+    offsets = torch.rand((states, rows * columns, 2), generator=generator)
+    return (cells + offsets) / torch.tensor([rows, columns], dtype=torch.float32) * 2.0 - 1.0
+
+
+def outflow_figures(agent: WINFlowNetsAgent, states: int, repeats: int = 8) -> None:
+    """The outflow's soft-value estimators on `states` stored next states of the agent, printed."""
+    beta, target = agent.flow_beta, agent.flow_update.target_flow
+    next_obs = torch.as_tensor(agent.flow_buffer.sample_steps(states, np.random.default_rng(0)).next_obs).reshape(states, -1)
+    side = 128
+    axis = (torch.arange(side, dtype=torch.float32) + 0.5) / side * 2.0 - 1.0
+    grid = torch.cartesian_prod(axis, axis)
+    generator = torch.Generator().manual_seed(0)
+    with torch.inference_mode(), matmul_precision(agent.precision):
+        values = torch.stack([target(state.view(1, -1), grid) for state in next_obs])         # (states, side^2)
+        truth = (torch.logsumexp(beta * values, dim=1) - math.log(grid.shape[0])) / beta
+        peak, quantiles = values.max(dim=1).values, torch.quantile(values, torch.tensor([0.5, 0.9, 0.99]), dim=1)
+        print(f"  f over the action box (median over states, reward units): max - median {float((peak - quantiles[0]).median()):.3f}, "
+              f"max - p90 {float((peak - quantiles[1]).median()):.3f}, max - p99 {float((peak - quantiles[2]).median()):.4f}, "
+              f"max - soft value {float((peak - truth).median()):.4f}")
+        draws = {f"uniform {n}": (lambda n=n: torch.rand((states, n, 2), generator=generator) * 2.0 - 1.0) for n in (8, 16, 32, 64)}
+        draws.update({f"stratified {r}x{c}": (lambda r=r, c=c: _stratified_actions(states, r, c, generator))
+                      for r, c in ((4, 4), (4, 6), (4, 8), (8, 8))})
+        for name, draw in draws.items():
+            errors = []
+            for _ in range(repeats):
+                actions = draw()
+                estimate = (torch.logsumexp(beta * target(next_obs.unsqueeze(1), actions), dim=1) - math.log(actions.shape[1])) / beta
+                errors.append(estimate - truth)
+            error = torch.stack(errors)                                                          # (repeats, states)
+            print(f"  {name:16s}: bias {float(error.mean()):+.4f}, rmse {float(error.pow(2).mean().sqrt()):.4f}, noise sd "
+                  f"{float(error.std(dim=0).mean()):.4f}, sd of the per-state bias {float(error.mean(dim=0).std()):.4f}")
+
+
+def bench_outflow(args: argparse.Namespace) -> None:
+    print(f"the outflow's soft value from n child actions, against a 128 x 128 grid over the action box, on "
+          f"{args.states} stored next states (reward units; 8 draws per state)")
+    for path in args.paths:
+        agent = WINFlowNetsAgent.load(path)
+        print(f"{path}: {agent.env_steps} env steps, flow_beta {agent.flow_beta:.0f}")
+        outflow_figures(agent, args.states)
+
+
 def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
 
@@ -402,6 +458,84 @@ def learning_run(job: tuple[str, dict[str, Any], int, int, int]) -> dict[str, An
           f"sampled training episodes {sampled_final:.2f}{tuned} ({seconds:.0f} s)", flush=True)
     return {"name": name, "seed": seed, "curve": curve, "flow_beta": betas, "sampled_final": sampled_final,
             "seconds": seconds}
+
+
+class GreedyPolicy:
+    """The argmax of one flow network over the agent's M candidates, drawn from a generator of its own."""
+
+    def __init__(self, agent: WINFlowNetsAgent, network: torch.nn.Module, seed: int) -> None:
+        self._agent, self._network = agent, network
+        self._generator = torch.Generator().manual_seed(seed)
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        agent = self._agent
+        return select_action(self._network, np.asarray(obs, np.float32), agent.action_dim, agent.config.candidate_actions,
+                             agent.sampling_scale, False, True, self._generator, agent.precision)
+
+
+def greedy_run(job: tuple[str, dict[str, Any], int, int, int]) -> dict[str, Any]:
+    """Train one config with greedy_average_rate; at every point evaluate F's argmax and its average's."""
+    name, values, seed, steps, eval_every = job
+    torch.set_num_threads(1)
+    config = WINFlowNetsConfig.from_dict({**values, "seed": seed})
+    if config.greedy_average_rate == 0.0:
+        raise ValueError(f"config {name} has no greedy_average_rate: there is no average to compare")
+    env, eval_env = make_env(seed=seed), make_env(seed=EVAL_SEED)
+    agent = WINFlowNetsAgent(config, STATE_DIM, ACTION_DIM)
+    points, started, next_eval = [], time.perf_counter(), eval_every
+    while agent.env_steps < steps:
+        run_episode(env, agent)
+        if agent.env_steps >= next_eval:
+            # Both networks see the same candidates: one seed per point, from (seed, step).
+            draws = int(np.random.SeedSequence([seed, agent.env_steps]).generate_state(1)[0])
+            returns = [evaluate(eval_env, GreedyPolicy(agent, network, draws), episodes=10, seed=EVAL_SEED)[0]
+                       for network in (agent.flow, agent.greedy_flow)]
+            points.append((agent.env_steps, *returns))
+            next_eval += eval_every
+    seconds = time.perf_counter() - started
+    print(f"  {name} seed {seed}: last points (step, F, average) {[tuple(round(v, 2) for v in p) for p in points[-3:]]} "
+          f"({seconds:.0f} s)", flush=True)
+    return {"name": name, "seed": seed, "points": points, "seconds": seconds}
+
+
+def report_greedy(runs: list[dict], since: int) -> None:
+    """Per seed: the final (last 3 points) of F's and the average's greedy policy, and the mean difference
+    over every point from `since` on; then those paired over the seeds with a 95 % bootstrap interval."""
+    rng = np.random.default_rng(0)
+    for name in dict.fromkeys(run["name"] for run in runs):
+        finals, spans = [], []
+        for run in (run for run in runs if run["name"] == name):
+            points = np.array(run["points"])
+            final = points[-3:, 1:].mean(axis=0)
+            later = points[points[:, 0] >= since]
+            spans.append(float((later[:, 2] - later[:, 1]).mean()))
+            finals.append(final)
+            print(f"  {name} seed {run['seed']}: final F {final[0]:.2f}, average {final[1]:.2f}; average minus F over "
+                  f"the {len(later)} points from {since}: {spans[-1]:+.2f}")
+        finals = np.array(finals)
+        for label, values in (("final", finals[:, 1] - finals[:, 0]), (f"points from {since}", np.array(spans))):
+            draws = rng.choice(values, size=(10_000, values.size)).mean(axis=1)
+            low, high = np.percentile(draws, [2.5, 97.5])
+            print(f"  {name}: average minus F, {label}: {values.mean():+.2f} [{low:+.2f}, {high:+.2f}] over {values.size} seeds"
+                  f" (F {finals[:, 0].mean():.2f}, average {finals[:, 1].mean():.2f})")
+
+
+def bench_greedy(args: argparse.Namespace) -> None:
+    configs = [parse_config(spec) for spec in args.config]
+    jobs = [(name, config.to_dict(), seed, args.steps, args.eval_every) for name, config in configs for seed in args.seeds]
+    print(f"greedy policy from F and from the average of its weights: {args.steps} env steps, seeds {args.seeds}, "
+          f"evaluation every {args.eval_every} steps (10 deterministic episodes, the same candidates for both)")
+    for label, value in reference_levels("normal", EVAL_SEED, 10).items():
+        print(f"  reference, {label}: {value:.2f}")
+    if args.jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(args.jobs, die_with_parent, (os.getpid(),)) as pool:
+            runs = pool.map(greedy_run, jobs, chunksize=1)
+    else:
+        runs = [greedy_run(job) for job in jobs]
+    report_greedy(runs, args.since)
+    if args.out:
+        Path(args.out).write_text(json.dumps(runs, indent=1))
+        print(f"points written to {args.out}")
 
 
 def final_return(run: dict) -> float:
@@ -586,6 +720,15 @@ def main() -> None:
     compare.add_argument("--config", action="append", help="name:field=value,... (changes to config/winflownets.yaml)")
     compare.add_argument("--jobs", type=int, default=1)
     compare.add_argument("--out", default=None, help="write every curve as JSON")
+    greedy = commands.add_parser("greedy")
+    greedy.add_argument("--steps", type=int, default=100_000)
+    greedy.add_argument("--eval-every", type=int, default=2_500)
+    greedy.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    greedy.add_argument("--config", action="append", required=True,
+                        help="name:field=value,... with greedy_average_rate (changes to config/winflownets.yaml)")
+    greedy.add_argument("--since", type=int, default=50_000, help="the mean difference over the points from this step on")
+    greedy.add_argument("--jobs", type=int, default=1)
+    greedy.add_argument("--out", default=None, help="write every run's points as JSON")
     agents = commands.add_parser("agents")
     agents.add_argument("paths", nargs="+", help="agent checkpoints (e.g. a benchmark run's agent-final.ckpt)")
     agents.add_argument("--episodes", type=int, default=20)
@@ -593,6 +736,9 @@ def main() -> None:
     precision = commands.add_parser("precision")
     precision.add_argument("paths", nargs="*", help="agent checkpoints (default: a fresh agent)")
     precision.add_argument("--states", type=int, default=200)
+    outflow = commands.add_parser("outflow")
+    outflow.add_argument("paths", nargs="+", help="agent checkpoints in the dual phase")
+    outflow.add_argument("--states", type=int, default=256)
     curves = commands.add_parser("curves")
     curves.add_argument("files", nargs="+", help="compare --out files")
     curves.add_argument("--reference", default=None, help="the config the others are compared with (default: the first)")
@@ -604,12 +750,16 @@ def main() -> None:
         bench_agents(args)
     elif args.command == "precision":
         bench_precision(args)
+    elif args.command == "outflow":
+        bench_outflow(args)
     elif args.command == "memory-child":
         memory_child(args.transitions, args.episodes, args.save_to)
     elif args.command == "load-child":
         load_child(args.path, args.episodes)
     elif args.command == "compare":
         bench_compare(args)
+    elif args.command == "greedy":
+        bench_greedy(args)
     else:
         if args.command in ("throughput", "all"):
             bench_throughput(args)

@@ -73,6 +73,7 @@ flow_beta_lr: 0.0003            # flow_beta_tuning: step on log beta per env ste
 inflow_edges: retrieved         # exp_return: observed edge + G's K parents in one inflow | observed (no G) | per_edge
 
 # sampling
+greedy_average_rate: 0.0        # greedy actions from an average of F's weights, rate max(this, 1/n) per F update (0: from F)
 outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)
 outflow_local_width: 0.2        # exp_return: half-width of the box around a_{t+1} they are drawn in
 outflow_refine_actions: 0       # exp_return: child actions in the box around the best child found (a local search for the max)

@@ -24,6 +24,7 @@ flow_reward_scale: 1.0          # lambda = flow_reward_scale * (flow_actions + 1
 flow_eps: 1.0                   # CFlowNets' epsilon
 
 candidate_actions: 1000
+greedy_average_rate: 0.0         # greedy actions from F itself (the paper)
 flow_actions: 32                # K (exp_dense: uniform actions of inflow and outflow)
 outflow_actions: 8              # (exp_return only)
 outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)

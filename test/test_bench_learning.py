@@ -1,6 +1,8 @@
 """bench/bench_learning.py as a user runs it: a killed comparison leaves no run training."""
 from __future__ import annotations
 
+import json
+import math
 import os
 import signal
 import subprocess
@@ -36,3 +38,57 @@ def test_a_killed_comparison_leaves_no_worker_training(tmp_path):
         driver.wait()
         for pid in filter(alive, workers):  # a failed check must not leave the orphans training either
             os.kill(pid, signal.SIGKILL)
+
+
+def run_bench(tmp_path: Path, *arguments: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(REPO / "bench" / "bench_learning.py"), *arguments], cwd=tmp_path,
+                          env=dict(os.environ), capture_output=True, text=True, timeout=300)
+
+
+TINY = "flow_hidden=16,retrieval_hidden=16,candidate_actions=64,flow_updates_per_episode=2,warmup_steps=200"
+
+
+def test_greedy_evaluates_f_and_its_average_on_the_same_points_and_needs_an_average(tmp_path):
+    result = run_bench(tmp_path, "greedy", "--steps", "400", "--eval-every", "200", "--seeds", "0", "--since", "0",
+                       "--config", f"tiny:{TINY},greedy_average_rate=0.1", "--out", "points.json")
+    assert result.returncode == 0, result.stderr
+    (run,) = json.loads((tmp_path / "points.json").read_text())
+    assert [point[0] for point in run["points"]] == [200, 400]
+    assert all(len(point) == 3 and all(math.isfinite(value) for value in point) for point in run["points"])
+    assert "tiny: average minus F, final:" in result.stdout
+    refused = run_bench(tmp_path, "greedy", "--steps", "400", "--seeds", "0", "--config", f"plain:{TINY}")
+    assert refused.returncode != 0 and "has no greedy_average_rate" in refused.stderr
+
+
+def test_outflow_reports_every_estimator_of_a_saved_agent(tmp_path):
+    sys.path.insert(0, str(REPO))
+    from winflow_ros.env import task
+    from winflow_ros.env.gym_env import make_env
+    from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
+    from winflow_ros.flownets.trainer import run_episode
+
+    config = WINFlowNetsConfig(flow_hidden=16, retrieval_hidden=16, candidate_actions=64, flow_updates_per_episode=2,
+                               warmup_steps=100)
+    agent = WINFlowNetsAgent(config, task.OBSERVATION_SIZE, task.ACTION_SIZE)
+    env = make_env(seed=0)
+    while agent.env_steps < 150:
+        run_episode(env, agent)
+    agent.save(tmp_path / "agent.ckpt")
+    result = run_bench(tmp_path, "outflow", "agent.ckpt", "--states", "16")
+    assert result.returncode == 0, result.stderr
+    rows = [line for line in result.stdout.splitlines() if "rmse" in line]
+    assert [row.split(":")[0].strip() for row in rows] == [
+        "uniform 8", "uniform 16", "uniform 32", "uniform 64",
+        "stratified 4x4", "stratified 4x6", "stratified 4x8", "stratified 8x8"]
+
+
+def test_stratified_actions_put_one_draw_in_each_cell():
+    sys.path.insert(0, str(REPO / "bench"))
+    import torch
+    from bench_learning import _stratified_actions
+
+    actions = _stratified_actions(5, 4, 8, torch.Generator().manual_seed(0))
+    assert actions.shape == (5, 32, 2) and bool((actions.abs() <= 1).all())
+    cells = torch.floor((actions + 1) / 2 * torch.tensor([4.0, 8.0])).to(torch.int64)
+    for state in cells:
+        assert sorted(map(tuple, state.tolist())) == [(row, column) for row in range(4) for column in range(8)]

@@ -7,6 +7,7 @@ import torch
 
 from winflow_ros.env.gym_env import make_env
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
+from winflow_ros.flownets.acting import select_action
 from winflow_ros.flownets.trainer import evaluate, run_episode
 
 SMALL = WINFlowNetsConfig(
@@ -175,6 +176,27 @@ def test_deterministic_action_is_the_argmax_over_candidates():
     assert sharp[:, 0].mean() > 0.98
 
 
+def test_greedy_actions_take_the_average_of_f_and_the_actor_copies_it():
+    agent = WINFlowNetsAgent(small(variant="winflownets_v1", greedy_average_rate=0.5), 10, 2)
+    env = make_env(seed=0)
+    for _ in range(2):
+        run_episode(env, agent)
+    assert agent.greedy_flow is agent.flow_update.average_flow
+    assert not same(parameters(agent.greedy_flow), parameters(agent.flow))
+    obs = np.zeros(10, np.float32)
+    generator = torch.Generator()
+    generator.set_state(agent._eval_rng.get_state())
+    expected = select_action(agent.greedy_flow, obs, 2, agent.config.candidate_actions, agent.sampling_scale, False,
+                             True, generator, agent.precision)
+    assert np.array_equal(agent.act(obs, deterministic=True), expected)
+    actor = agent.make_actor()
+    assert same(parameters(actor._greedy), parameters(agent.greedy_flow))
+    assert same(parameters(actor._flow), parameters(agent.flow))
+    plain = WINFlowNetsAgent(small(variant="winflownets_v1"), 10, 2)
+    plain_actor = plain.make_actor()
+    assert plain.greedy_flow is plain.flow and plain_actor._greedy is plain_actor._flow
+
+
 def test_bad_inputs_are_refused_and_change_nothing():
     agent = WINFlowNetsAgent(SMALL, 10, 2)
     good = np.zeros(10)
@@ -304,6 +326,7 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
         seed=4, flow_hidden=64, flow_updates_per_episode=10, flow_batch_size=64, candidate_actions=256,
         buffer_capacity=10_000, warmup_steps=1_000, matmul_precision="ieee",
         adapt_steps=1_000, adapt_recent_fraction=0.5, adapt_target_rate=0.05, adapt_retrieval_updates=20,
+        greedy_average_rate=0.001,
     )
     agent = WINFlowNetsAgent(config, 10, 2)
     env = make_env(seed=4)
@@ -315,6 +338,9 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
         run_episode(env, agent)
         if agent.detections:
             assert agent.last_detection == agent.detections[0]
+            # The average of F restarted at the detection: it holds this episode's updates only.
+            assert 0 < agent.flow_update.averaged_updates < agent.flow_updates
+            assert agent.flow_update.averaged_updates == config.adapt_flow_updates_per_episode  # reacting
     (detection,) = agent.detections
     assert detection["kind"] == "change" and detection["env_step"] - 5_000 <= 1_000
     assert 4_500 <= detection["change_step"] <= detection["env_step"]

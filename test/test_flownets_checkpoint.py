@@ -54,7 +54,7 @@ def assert_equal_states(first, second, where="state"):
 @pytest.mark.parametrize("changes", [{"variant": "winflownets"}, {"variant": "cflownets"},
                                      {"variant": "winflownets_v2"}, {"flow_beta_tuning": True, "flow_beta_lr": 0.01},
                                      {"flow_layer_norm": True, "flow_weight_projection": True,
-                                      "flow_recency": 0.99, "flow_recency_min": 20}])
+                                      "flow_recency": 0.99, "flow_recency_min": 20, "greedy_average_rate": 0.1}])
 def test_save_load_continue_equals_training_straight_through(tmp_path, changes):
     """N episodes, save, load into a new agent, M more == N + M straight: every tensor, array and counter.
 

@@ -125,6 +125,36 @@ def test_weight_projection_keeps_each_layer_norms_input_layer_at_its_initial_nor
         WINFlowNetsConfig(flow_weight_projection=True)
 
 
+def flat_weights(network: torch.nn.Module) -> torch.Tensor:
+    return torch.cat([parameter.detach().flatten() for parameter in network.parameters()])
+
+
+@pytest.mark.parametrize("rate", [0.25, 0.01])
+def test_the_greedy_average_is_the_mean_of_fs_iterates_then_an_exponential_one_and_restarts_from_f(rate):
+    buffer = filled_buffer(100)
+    config = WINFlowNetsConfig(flow_batch_size=16, flow_lr=0.05)
+    flow = FlowNetwork(3, 1, 8, 2)
+    update = FlowUpdate(flow, config.flow_lr, buffer, np.random.default_rng(0), torch.Generator().manual_seed(0), "ieee",
+                        average_rate=rate)
+    plan = BatchPlan(0, 0.0, 0.0, False, 0.005, 10, 10)
+    retrieval = RetrievalNetwork(3, 1, 8, 1)
+    iterates, expected = [], None
+    for n in range(1, 9):
+        update.train(1, config, plan, retrieval)
+        iterates.append(flat_weights(flow))
+        weight = max(rate, 1.0 / n)
+        expected = iterates[-1] if expected is None else expected + weight * (iterates[-1] - expected)
+    assert update.averaged_updates == 8
+    assert torch.allclose(flat_weights(update.average_flow), expected, atol=1e-6)
+    if rate == 0.01:   # below 1/8: the plain mean of the 8 iterates
+        assert torch.allclose(flat_weights(update.average_flow), torch.stack(iterates).mean(0), atol=1e-6)
+    assert not torch.allclose(flat_weights(update.average_flow), flat_weights(flow))
+    update.restart_average()
+    update.train(1, config, plan, retrieval)
+    assert torch.equal(flat_weights(update.average_flow), flat_weights(flow))   # afresh from F
+    assert FlowUpdate(flow, 0.1, buffer, np.random.default_rng(0), torch.Generator(), "ieee").average_flow is None
+
+
 def test_the_reaction_widens_sampling_only_while_it_runs():
     config = WINFlowNetsConfig(adapt_sampling_temperature=4.0)
     monitor = FaultMonitor(detector_settings(config))

@@ -16,6 +16,7 @@ class ActingSource(Protocol):
     """What an actor copies from the agent (WINFlowNetsAgent): F, the phase's sampling and the precision."""
 
     flow: FlowNetwork | FlowEnsemble
+    greedy_flow: FlowNetwork | FlowEnsemble
     action_dim: int
     config: Any
     acts_uniformly: bool
@@ -77,15 +78,15 @@ class FlowActor:
         self.sync_from(agent)
 
     def sync_from(self, agent: ActingSource) -> None:
-        """Take the agent's current flow network, phase and candidate count."""
-        flow = copy.deepcopy(agent.flow)
-        flow.requires_grad_(False)
-        self._flow, self._uniform, self._scale = flow, agent.acts_uniformly, agent.sampling_scale
+        """Take the agent's current flow network (and the one greedy actions take), phase and candidate count."""
+        flow = copy.deepcopy(agent.flow).requires_grad_(False)
+        greedy = flow if agent.greedy_flow is agent.flow else copy.deepcopy(agent.greedy_flow).requires_grad_(False)
+        self._flow, self._greedy, self._uniform, self._scale = flow, greedy, agent.acts_uniformly, agent.sampling_scale
         self._candidates, self._precision = agent.config.candidate_actions, agent.precision
 
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
         """As WINFlowNetsAgent.act, with the network of the last sync_from."""
-        flow, uniform, scale = self._flow, self._uniform, self._scale
+        flow, uniform, scale = self._greedy if deterministic else self._flow, self._uniform, self._scale
         state = finite_vector("obs", obs, flow.state_dim, np.float32)
         return select_action(
             flow, state, self._action_dim, self._candidates, scale, uniform, deterministic, self._generator,

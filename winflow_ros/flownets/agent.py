@@ -76,7 +76,7 @@ class WINFlowNetsAgent(Checkpointable):
         )
         """The buffer G trains on: the shared one, the warm-up buffer (v2) or the pretrain data set (cflownets)."""
         self.flow_update = FlowUpdate(flow, config.flow_lr, self.flow_buffer, self._replay_rng, self._act_rng,
-                                      self.precision)
+                                      self.precision, config.greedy_average_rate)
         self.retrieval_update = RetrievalUpdate(
             retrieval, config.retrieval_lr_start, self.retrieval_buffer,
             self.retrieval_buffer is self.flow_buffer, self._replay_rng, self.precision,
@@ -120,6 +120,13 @@ class WINFlowNetsAgent(Checkpointable):
     @property
     def flow(self) -> FlowNetwork | FlowEnsemble:
         return self.flow_update.flow
+
+    @property
+    def greedy_flow(self) -> FlowNetwork | FlowEnsemble:
+        """The network greedy (deterministic) actions take: the average of F's weights with
+        greedy_average_rate, else F itself."""
+        average = self.flow_update.average_flow
+        return self.flow if average is None else average
 
     @property
     def retrieval(self) -> RetrievalNetwork:
@@ -182,11 +189,12 @@ class WINFlowNetsAgent(Checkpointable):
 
     # ----------------------------------------------------------------- acting
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
-        """float32 action in [-1, 1]^A: uniform in warm-up/pretrain unless deterministic, else from F."""
+        """float32 action in [-1, 1]^A: uniform in warm-up/pretrain unless deterministic, else drawn from
+        F, or deterministic: the argmax of greedy_flow."""
         state = finite_vector("obs", obs, self.state_dim, np.float32)
-        generator = self._eval_rng if deterministic else self._act_rng
+        generator, flow = (self._eval_rng, self.greedy_flow) if deterministic else (self._act_rng, self.flow)
         return select_action(
-            self.flow, state, self.action_dim, self.config.candidate_actions, self.sampling_scale,
+            flow, state, self.action_dim, self.config.candidate_actions, self.sampling_scale,
             self.acts_uniformly, deterministic, generator, self.precision,
         )
 
@@ -261,6 +269,8 @@ class WINFlowNetsAgent(Checkpointable):
             return {**losses, **phase_updates}
         self.last_detection = self.monitor.test_episode(
             self.retrieval, self.flow_buffer, episode_length, self.env_steps, config, self.precision)
+        if self.last_detection is not None and config.reaction:
+            self.flow_update.restart_average()
         plan = self.monitor.plan(config, self.env_steps, self.flow_buffer.size)
         tuned: dict[str, float] = {}
         if self.beta_tuner is not None:

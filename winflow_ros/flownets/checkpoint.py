@@ -143,6 +143,8 @@ class Checkpointable:
             "action_dim": self.action_dim,
             "flow": flow["flow"],
             "target_flow": flow["target_flow"],
+            "average_flow": flow["average_flow"],
+            "averaged_updates": flow["averaged_updates"],
             "retrieval": retrieval["retrieval"],
             "flow_optimizer": flow["flow_optimizer"],
             "retrieval_optimizer": retrieval["retrieval_optimizer"],

@@ -151,6 +151,8 @@ class WINFlowNetsConfig:
 
     candidate_actions: int = _int(1000, 1, 1_000_000, section=_SAMPLING,
         help="M: uniform candidates per action selection")
+    greedy_average_rate: float = _field(0.0, _Rule(float, 0.0, 1.0), section=_SAMPLING, probe=True,
+        help="greedy actions from an average of F's weights, rate max(this, 1/n) per F update (0: from F)")
     flow_actions: int = _int(4, 1, 100_000, section=_SAMPLING,
         help="K: uniform actions per state in the flow-matching loss (exp_return: G parents)")
     outflow_actions: int = _int(32, 1, 100_000, section=_SAMPLING,

@@ -26,12 +26,17 @@ def _norm(group: list[torch.nn.Parameter]) -> float:
 
 
 class FlowUpdate:
-    """F, its Polyak copy (exp_return's outflow side, never trained by gradient) and F's optimiser."""
+    """F, its Polyak copy (exp_return's outflow side, never trained by gradient), F's optimiser and,
+    with an average rate, the average of F's weights that greedy actions take."""
 
     def __init__(self, flow: FlowNetwork | FlowEnsemble, lr: float, buffer: EpisodeReplayBuffer,
-                 replay_rng: np.random.Generator, loss_rng: torch.Generator, precision: str) -> None:
+                 replay_rng: np.random.Generator, loss_rng: torch.Generator, precision: str,
+                 average_rate: float = 0.0) -> None:
         self.flow = flow
         self.target_flow = copy.deepcopy(flow).requires_grad_(False)
+        self.average_rate = average_rate
+        self.average_flow = copy.deepcopy(flow).requires_grad_(False) if average_rate > 0.0 else None
+        self.averaged_updates = 0  # F updates in the average since it (re)started
         self.optimizer = torch.optim.Adam(flow.parameters(), lr=lr)
         self.buffer = buffer
         self._replay_rng, self._loss_rng, self._precision = replay_rng, loss_rng, precision
@@ -81,9 +86,26 @@ class FlowUpdate:
                     with torch.no_grad():
                         for target, online in zip(self.target_flow.parameters(), self.flow.parameters()):
                             target.lerp_(online, rate)
+                if self.average_flow is not None:
+                    self._average()
                 total += float(loss.detach())
         self.updates += updates
         return total / updates
+
+    @torch.no_grad()
+    def _average(self) -> None:
+        """One step of the average: weight max(rate, 1/n) on F after its n-th update since the start, so
+        the average is the plain mean of F's iterates until 1/rate updates, then an exponential one
+        (Polyak-Ruppert averaging): greedy actions do not follow F's fluctuations between updates."""
+        self.averaged_updates += 1
+        weight = max(self.average_rate, 1.0 / self.averaged_updates)
+        for average, online in zip(self.average_flow.parameters(), self.flow.parameters()):
+            average.lerp_(online, weight)
+
+    def restart_average(self) -> None:
+        """The next update starts the average afresh from F (after a change of the arm, F's older
+        iterates describe the arm as it was)."""
+        self.averaged_updates = 0
 
     @torch.no_grad()
     def _project(self) -> None:
@@ -97,9 +119,14 @@ class FlowUpdate:
 
     def state_dict(self) -> dict[str, Any]:
         return {"flow": self.flow.state_dict(), "target_flow": self.target_flow.state_dict(),
-                "flow_optimizer": self.optimizer.state_dict()}
+                "flow_optimizer": self.optimizer.state_dict(),
+                "average_flow": None if self.average_flow is None else self.average_flow.state_dict(),
+                "averaged_updates": self.averaged_updates}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.flow.load_state_dict(state["flow"])
         self.target_flow.load_state_dict(state["target_flow"])
         self.optimizer.load_state_dict(state["flow_optimizer"])
+        if self.average_flow is not None:  # a config with an average was saved by code that writes it
+            self.average_flow.load_state_dict(state["average_flow"])
+            self.averaged_updates = int(state["averaged_updates"])
