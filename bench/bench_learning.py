@@ -344,7 +344,10 @@ def _stratified_actions(states: int, rows: int, columns: int, generator: torch.G
     return (cells + offsets) / torch.tensor([rows, columns], dtype=torch.float32) * 2.0 - 1.0
 
 
-def outflow_figures(agent: WINFlowNetsAgent, states: int, repeats: int = 8) -> None:
+OUTFLOW_DRAWS = 8  # draws of each estimator per state
+
+
+def outflow_figures(agent: WINFlowNetsAgent, states: int, repeats: int = OUTFLOW_DRAWS) -> None:
     """The outflow's soft-value estimators on `states` stored next states of the agent, printed."""
     beta, target = agent.flow_beta, agent.flow_update.target_flow
     next_obs = torch.as_tensor(agent.flow_buffer.sample_steps(states, np.random.default_rng(0)).next_obs).reshape(states, -1)
@@ -375,7 +378,7 @@ def outflow_figures(agent: WINFlowNetsAgent, states: int, repeats: int = 8) -> N
 
 def bench_outflow(args: argparse.Namespace) -> None:
     print(f"the outflow's soft value from n child actions, against a 128 x 128 grid over the action box, on "
-          f"{args.states} stored next states (reward units; 8 draws per state)")
+          f"{args.states} stored next states (reward units; {OUTFLOW_DRAWS} draws per state)")
     for path in args.paths:
         agent = WINFlowNetsAgent.load(path)
         print(f"{path}: {agent.env_steps} env steps, flow_beta {agent.flow_beta:.0f}")
@@ -460,6 +463,20 @@ def learning_run(job: tuple[str, dict[str, Any], int, int, int]) -> dict[str, An
             "seconds": seconds}
 
 
+def training_runs(worker: Callable[[tuple[str, dict[str, Any], int, int, int]], dict[str, Any]],
+                  configs: list[tuple[str, WINFlowNetsConfig]], args: argparse.Namespace) -> list[dict[str, Any]]:
+    """worker's run of every config and seed in args.seeds (args.steps, args.eval_every), in args.jobs
+    processes, after the reference levels of the evaluation episodes."""
+    jobs = [(name, config.to_dict(), seed, args.steps, args.eval_every) for name, config in configs for seed in args.seeds]
+    for label, value in reference_levels("normal", EVAL_SEED, 10).items():
+        print(f"  reference, {label}: {value:.2f}")
+    if args.jobs <= 1:
+        return [worker(job) for job in jobs]
+    # Workers die with this process: a killed bench must not leave its runs training.
+    with multiprocessing.get_context("spawn").Pool(args.jobs, die_with_parent, (os.getpid(),)) as pool:
+        return pool.map(worker, jobs, chunksize=1)  # one run per task: no idle worker at the end
+
+
 class GreedyPolicy:
     """The argmax of one flow network over the agent's M candidates, drawn from a generator of its own."""
 
@@ -522,16 +539,9 @@ def report_greedy(runs: list[dict], since: int) -> None:
 
 def bench_greedy(args: argparse.Namespace) -> None:
     configs = [parse_config(spec) for spec in args.config]
-    jobs = [(name, config.to_dict(), seed, args.steps, args.eval_every) for name, config in configs for seed in args.seeds]
     print(f"greedy policy from F and from the average of its weights: {args.steps} env steps, seeds {args.seeds}, "
           f"evaluation every {args.eval_every} steps (10 deterministic episodes, the same candidates for both)")
-    for label, value in reference_levels("normal", EVAL_SEED, 10).items():
-        print(f"  reference, {label}: {value:.2f}")
-    if args.jobs > 1:
-        with multiprocessing.get_context("spawn").Pool(args.jobs, die_with_parent, (os.getpid(),)) as pool:
-            runs = pool.map(greedy_run, jobs, chunksize=1)
-    else:
-        runs = [greedy_run(job) for job in jobs]
+    runs = training_runs(greedy_run, configs, args)
     report_greedy(runs, args.since)
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=1))
@@ -580,17 +590,9 @@ def unpaired_difference(runs: list[dict], first: str, second: str,
 def bench_compare(args: argparse.Namespace) -> None:
     base = default_config().to_dict()  # read once: the file may change while the runs train
     configs = [parse_config(spec) for spec in (args.config or ["default:"])]
-    jobs = [(name, config.to_dict(), seed, args.steps, args.eval_every) for name, config in configs for seed in args.seeds]
     print(f"learning comparison: {args.steps} env steps, seeds {args.seeds}, evaluation every {args.eval_every} steps "
           f"(10 deterministic episodes, dense Reacher-v5 return), {args.jobs} process(es)")
-    for label, value in reference_levels("normal", EVAL_SEED, 10).items():
-        print(f"  reference, {label}: {value:.2f}")
-    if args.jobs > 1:
-        # Workers die with this process: a killed comparison must not leave its runs training.
-        with multiprocessing.get_context("spawn").Pool(args.jobs, die_with_parent, (os.getpid(),)) as pool:
-            runs = pool.map(learning_run, jobs, chunksize=1)  # one run per task: no idle worker at the end
-    else:
-        runs = [learning_run(job) for job in jobs]
+    runs = training_runs(learning_run, configs, args)
     for run in runs:
         config = next(config for name, config in configs if name == run["name"])
         run["changes"] = {key: value for key, value in config.to_dict().items() if base[key] != value and key != "seed"}

@@ -21,6 +21,13 @@ def emphasised_window(filled: int, eta: float, smallest: int, update: int, updat
     return min(filled, max(round(filled * eta ** (1000.0 * (update + 1) / updates)), smallest))
 
 
+@torch.no_grad()
+def _move_towards(copy_of_flow: torch.nn.Module, flow: torch.nn.Module, weight: float) -> None:
+    """Every weight of a copy of F moves by `weight` towards F's (the Polyak copy, the greedy average)."""
+    for copied, online in zip(copy_of_flow.parameters(), flow.parameters()):
+        copied.lerp_(online, weight)
+
+
 def _norm(group: list[torch.nn.Parameter]) -> float:
     return float(torch.sqrt(sum((parameter.detach() ** 2).sum() for parameter in group)))
 
@@ -83,24 +90,19 @@ class FlowUpdate:
                 if config.flow_weight_projection:
                     self._project()
                 if polyak:
-                    with torch.no_grad():
-                        for target, online in zip(self.target_flow.parameters(), self.flow.parameters()):
-                            target.lerp_(online, rate)
+                    _move_towards(self.target_flow, self.flow, rate)
                 if self.average_flow is not None:
                     self._average()
                 total += float(loss.detach())
         self.updates += updates
         return total / updates
 
-    @torch.no_grad()
     def _average(self) -> None:
         """One step of the average: weight max(rate, 1/n) on F after its n-th update since the start, so
         the average is the plain mean of F's iterates until 1/rate updates, then an exponential one
         (Polyak-Ruppert averaging): greedy actions do not follow F's fluctuations between updates."""
         self.averaged_updates += 1
-        weight = max(self.average_rate, 1.0 / self.averaged_updates)
-        for average, online in zip(self.average_flow.parameters(), self.flow.parameters()):
-            average.lerp_(online, weight)
+        _move_towards(self.average_flow, self.flow, max(self.average_rate, 1.0 / self.averaged_updates))
 
     def restart_average(self) -> None:
         """The next update starts the average afresh from F (after a change of the arm, F's older
