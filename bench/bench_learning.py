@@ -65,6 +65,7 @@ from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.analysis.metrics import SAMPLED_EPISODES  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.networks import NATIVE_BF16_FLAGS, cpu_flags, matmul_precision, resolve_precision  # noqa: E402
+from winflow_ros.flownets.losses.exp_return import child_action_draws, grid_shape  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
 from winflow_ros.flownets.acting import select_action  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
@@ -337,13 +338,6 @@ def bench_precision(args: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------ memory
-def _stratified_actions(states: int, rows: int, columns: int, generator: torch.Generator) -> torch.Tensor:
-    """One uniform action in each cell of a rows x columns grid over [-1, 1]^2, per state (states, rows x columns, 2)."""
-    cells = torch.cartesian_prod(torch.arange(rows), torch.arange(columns)).to(torch.float32)
-    offsets = torch.rand((states, rows * columns, 2), generator=generator)
-    return (cells + offsets) / torch.tensor([rows, columns], dtype=torch.float32) * 2.0 - 1.0
-
-
 OUTFLOW_DRAWS = 8  # draws of each estimator per state
 
 
@@ -362,9 +356,9 @@ def outflow_figures(agent: WINFlowNetsAgent, states: int, repeats: int = OUTFLOW
         print(f"  f over the action box (median over states, reward units): max - median {float((peak - quantiles[0]).median()):.3f}, "
               f"max - p90 {float((peak - quantiles[1]).median()):.3f}, max - p99 {float((peak - quantiles[2]).median()):.4f}, "
               f"max - soft value {float((peak - truth).median()):.4f}")
-        draws = {f"uniform {n}": (lambda n=n: torch.rand((states, n, 2), generator=generator) * 2.0 - 1.0) for n in (8, 16, 32, 64)}
-        draws.update({f"stratified {r}x{c}": (lambda r=r, c=c: _stratified_actions(states, r, c, generator))
-                      for r, c in ((4, 4), (4, 6), (4, 8), (8, 8))})
+        draws = {f"uniform {n}": (lambda n=n: child_action_draws((states,), n, 2, False, generator)) for n in (8, 16, 32, 64)}
+        draws.update({"stratified {}x{}".format(*grid_shape(n, 2)): (lambda n=n: child_action_draws((states,), n, 2, True, generator))
+                      for n in (16, 24, 32, 64)})
         for name, draw in draws.items():
             errors = []
             for _ in range(repeats):

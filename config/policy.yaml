@@ -91,6 +91,7 @@ winflow_policy:
 
     # sampling
     greedy_average_rate: 0.0        # greedy actions from an average of F's weights, rate max(this, 1/n) per F update (0: from F)
+    outflow_sampling: uniform       # exp_return: child actions independent | stratified (one in each cell of a grid of outflow_actions cells)
     outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)
     outflow_local_width: 0.2        # exp_return: half-width of the box around a_{t+1} they are drawn in
     outflow_refine_actions: 0       # exp_return: child actions in the box around the best child found (a local search for the max)

@@ -27,6 +27,7 @@ candidate_actions: 1000
 greedy_average_rate: 0.0         # greedy actions from F itself (the paper)
 flow_actions: 32                # K (exp_dense: uniform actions of inflow and outflow)
 outflow_actions: 8              # (exp_return only)
+outflow_sampling: uniform       # (exp_return only)
 outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)
 outflow_local_width: 0.2        # exp_return: half-width of the box around a_{t+1} they are drawn in
 outflow_refine_actions: 0

@@ -81,14 +81,3 @@ def test_outflow_reports_every_estimator_of_a_saved_agent(tmp_path):
         "uniform 8", "uniform 16", "uniform 32", "uniform 64",
         "stratified 4x4", "stratified 4x6", "stratified 4x8", "stratified 8x8"]
 
-
-def test_stratified_actions_put_one_draw_in_each_cell():
-    sys.path.insert(0, str(REPO / "bench"))
-    import torch
-    from bench_learning import _stratified_actions
-
-    actions = _stratified_actions(5, 4, 8, torch.Generator().manual_seed(0))
-    assert actions.shape == (5, 32, 2) and bool((actions.abs() <= 1).all())
-    cells = torch.floor((actions + 1) / 2 * torch.tensor([4.0, 8.0])).to(torch.int64)
-    for state in cells:
-        assert sorted(map(tuple, state.tolist())) == [(row, column) for row in range(4) for column in range(8)]

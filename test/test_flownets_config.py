@@ -21,6 +21,7 @@ BAD_VALUES = {
     "control_cost": [-0.1, None],
     "inflow_edges": ["parents", 1],
     "outflow_actions": [0, 2.5],
+    "outflow_sampling": ["latin", 1, None],
     "outflow_local_actions": [-1, 2.5],
     "outflow_refine_actions": [-1, 0.5],
     "outflow_local_width": [0.0, 2.5, "wide"],

@@ -10,7 +10,10 @@ import torch
 from winflow_ros.flownets.losses import flow_reward
 from winflow_ros.flownets.losses.additive import flow_matching_loss, log_inflow, log_outflow
 from winflow_ros.flownets.losses.batch import FlowBatch, trajectory_loss
-from winflow_ros.flownets.losses.exp_return import SoftFlowSettings, local_soft_value, soft_flow_matching_loss
+from winflow_ros.flownets.config import WINFlowNetsConfig
+from winflow_ros.flownets.losses.exp_return import (
+    SoftFlowSettings, child_action_draws, grid_shape, local_soft_value, soft_flow_matching_loss,
+)
 from winflow_ros.flownets.losses.retrieval import retrieval_loss
 from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork
 
@@ -242,6 +245,35 @@ def test_local_soft_value_is_an_unbiased_estimate_of_the_uniform_integral():
                                0.2, generator)
     expected = (torch.logsumexp(beta * flow(states[:5].unsqueeze(2), uniform[:5]), -1) - math.log(8)) / beta
     torch.testing.assert_close(no_next, expected)
+
+
+@pytest.mark.parametrize(("cells", "dims", "shape"), [(32, 2, (4, 8)), (64, 2, (8, 8)), (24, 2, (4, 6)), (31, 2, (1, 31)),
+                                                     (12, 3, (2, 2, 3)), (5, 1, (5,))])
+def test_grid_shape_is_the_most_even_split_into_whole_factors(cells, dims, shape):
+    assert grid_shape(cells, dims) == shape
+
+
+def test_stratified_child_actions_put_one_draw_in_every_cell_and_estimate_the_integral_with_less_noise():
+    generator = torch.Generator().manual_seed(0)
+    draws = child_action_draws((500, 2), 32, 2, True, generator)                             # (500, 2, 32, 2)
+    cells = torch.floor((draws + 1.0) / 2.0 * torch.tensor([4.0, 8.0])).to(torch.int64)
+    cell_index = (cells[..., 0] * 8 + cells[..., 1]).sort(dim=-1).values
+    assert torch.equal(cell_index, torch.arange(32).expand(500, 2, 32))
+    # Each draw is uniform over the box: the mean of exp(beta f) is the integral's, as with independent draws ...
+    beta, flow = 30.0, _Peak(0.3)
+    # (1/4) x integral over [-1, 1]^2 of exp(-beta |a - c|^2), one erf factor per axis.
+    axis = math.sqrt(math.pi / beta) / 2 * (math.erf(0.7 * math.sqrt(beta)) + math.erf(1.3 * math.sqrt(beta)))
+    exact = axis**2 / 4
+    states = torch.zeros(4000, 1, 3)
+    estimates = {}
+    for stratified in (False, True):
+        actions = child_action_draws((4000, 1), 32, 2, stratified, generator)
+        estimates[stratified] = torch.exp(beta * flow(states.unsqueeze(2), actions)).mean(-1)
+        assert float(estimates[stratified].mean()) == pytest.approx(exact, rel=0.03)
+    # ... and the even cover makes the per-row estimate less noisy.
+    assert float(estimates[True].std()) < 0.8 * float(estimates[False].std())
+    assert SoftFlowSettings.from_config(WINFlowNetsConfig(outflow_sampling="stratified")).stratified_children
+    assert not SoftFlowSettings.from_config(WINFlowNetsConfig()).stratified_children
 
 
 def _soft_batch(seed: int, size: int = 3) -> FlowBatch:

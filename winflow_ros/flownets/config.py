@@ -27,7 +27,7 @@ RUNTIME_FIELDS = frozenset({
     "flow_reward", "reward_temperature", "sparse_reward_min", "flow_reward_scale", "flow_eps", "flow_actions",
     "flow_batch_episodes", "flow_updates_per_episode", "retrieval_batch_size", "retrieval_updates_per_episode",
     "flow_beta", "discount", "target_update_rate", "control_cost", "flow_batch", "flow_batch_size", "inflow_edges",
-    "outflow_actions", "outflow_local_actions", "outflow_local_width", "outflow_refine_actions", "flow_nstep",
+    "outflow_actions", "outflow_sampling", "outflow_local_actions", "outflow_local_width", "outflow_refine_actions", "flow_nstep",
     "flow_recency", "flow_recency_min",
     "flow_target_entropy", "flow_beta_lr", "candidate_actions",
     "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_target_rate", "adapt_retrieval_updates",
@@ -38,6 +38,7 @@ RUNTIME_FIELDS = frozenset({
 
 FLOW_BATCHES = ("transitions", "episodes")
 INFLOW_EDGES = ("retrieved", "observed", "per_edge")
+OUTFLOW_SAMPLINGS = ("uniform", "stratified")
 DETECTOR_SIGNALS = ("episode", "familiar", "local", "local_all")
 
 
@@ -157,6 +158,8 @@ class WINFlowNetsConfig:
         help="K: uniform actions per state in the flow-matching loss (exp_return: G parents)")
     outflow_actions: int = _int(32, 1, 100_000, section=_SAMPLING,
         help="exp_return: uniform child actions per state in the outflow")
+    outflow_sampling: str = _field("uniform", _Rule(str, choices=OUTFLOW_SAMPLINGS), section=_SAMPLING, probe=True,
+        help="exp_return: child actions independent | stratified (one in each cell of a grid of outflow_actions cells)")
     outflow_local_actions: int = _int(0, 0, 100_000, section=_SAMPLING, probe=True,
         help="exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)")
     outflow_local_width: float = _positive(0.2, 2.0, section=_SAMPLING, probe=True,

@@ -20,6 +20,31 @@ def log_mean_exp(values: torch.Tensor, dim: int = -1) -> torch.Tensor:
     return torch.logsumexp(values, dim=dim) - math.log(values.shape[dim])
 
 
+def grid_shape(cells: int, dims: int) -> tuple[int, ...]:
+    """The most even split of `cells` into `dims` whole factors, smallest first (32 cells in 2-D: 4 x 8)."""
+    if dims == 1:
+        return (cells,)
+    first = max(d for d in range(1, cells + 1) if cells % d == 0 and d ** dims <= cells)
+    return (first, *grid_shape(cells // first, dims - 1))
+
+
+def child_action_draws(leading: tuple[int, ...], count: int, action_dim: int, stratified: bool,
+                       generator: torch.Generator) -> torch.Tensor:
+    """count child actions in [-1, 1]^A per row (*leading, count, A): independent uniform draws, or one
+    uniform draw in each cell of a grid_shape(count, A) grid over the box.
+
+    Each stratified draw is still uniform over the box, so every estimate built on uniform draws stays
+    valid; but the draws cover the box evenly, and a narrow peak of f that independent draws miss in a
+    third of the rows is hit about as often as its area says (docs/learning.md, issue 16 round 8).
+    """
+    offsets = torch.rand((*leading, count, action_dim), generator=generator)
+    if not stratified:
+        return offsets * 2.0 - 1.0
+    shape = torch.tensor(grid_shape(count, action_dim), dtype=offsets.dtype)
+    cells = torch.cartesian_prod(*(torch.arange(int(n), dtype=offsets.dtype) for n in shape)).reshape(count, action_dim)
+    return (cells + offsets) / shape * 2.0 - 1.0
+
+
 def local_soft_value(
     target_flow: FlowNetwork,
     next_obs: torch.Tensor,
@@ -89,12 +114,14 @@ class SoftFlowSettings:
     local_width: float = 0.2  # outflow_local_width
     drop_stale_observed: bool = False  # the reaction's adapt_replace_stale_edges: G's parents only for stale steps
     refine_actions: int = 0  # outflow_refine_actions: child actions near the best child found
+    stratified_children: bool = False  # outflow_sampling == "stratified"
 
     @classmethod
     def from_config(cls, config: Any) -> SoftFlowSettings:
         return cls(config.flow_beta, config.discount, config.control_cost, config.flow_actions,
                    config.outflow_actions, config.inflow_edges, config.outflow_local_actions,
-                   config.outflow_local_width, refine_actions=config.outflow_refine_actions)
+                   config.outflow_local_width, refine_actions=config.outflow_refine_actions,
+                   stratified_children=config.outflow_sampling == "stratified")
 
 
 def soft_flow_matching_loss(
@@ -114,7 +141,8 @@ def soft_flow_matching_loss(
       outflow(s') = discount * (1/beta) log mean_a' exp(beta f_target(s', a'))       over child edges
     The parent edges are the observed one (s_t, a_t) and G's K parents G(s', u_k) with uniform u_k,
     whose edge reward Reacher gives in closed form, r = -|fingertip - target|(s') - control_cost |u_k|^2;
-    the child edges are the observed a_{t+1} (where the episode goes on) and outflow_actions uniform ones.
+    the child edges are the observed a_{t+1} (where the episode goes on) and outflow_actions uniform ones
+    (independent, or stratified over the box: child_action_draws).
     With an exact G every parent edge has f - r = outflow, so the condition is the soft Bellman
     equation with a uniform reference measure (Tiapkin et al., 2024). The outflow comes from a slowly
     updated copy of F (target_flow) without gradient; with discount < 1 it is bootstrapped through
@@ -130,7 +158,7 @@ def soft_flow_matching_loss(
     obs, action, next_obs = batch.obs, batch.action, batch.next_obs
     size, length, action_dim = action.shape
     parent_actions = torch.rand((size, length, settings.parent_actions, action_dim), generator=generator) * 2.0 - 1.0
-    child_actions = torch.rand((size, length, settings.child_actions, action_dim), generator=generator) * 2.0 - 1.0
+    child_actions = child_action_draws((size, length), settings.child_actions, action_dim, settings.stratified_children, generator)
     if batch.bootstrap_obs is None:
         value_obs, value_action, value_terminal = next_obs, batch.next_action, batch.terminal
         has_next = ~batch.terminal & batch.mask
