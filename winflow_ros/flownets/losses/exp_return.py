@@ -34,8 +34,8 @@ def child_action_draws(leading: tuple[int, ...], count: int, action_dim: int, st
     uniform draw in each cell of a grid_shape(count, A) grid over the box.
 
     Each stratified draw is still uniform over the box, so every estimate built on uniform draws stays
-    valid; but the draws cover the box evenly, and a narrow peak of f that independent draws miss in a
-    third of the rows is hit about as often as its area says (docs/learning.md, issue 16 round 8).
+    valid; but the draws cover the box evenly, so a narrow peak of f is hit more evenly across rows
+    and the soft value's error falls (by a quarter at 32 draws; docs/learning.md, issue 16 rounds 7-8).
     """
     offsets = torch.rand((*leading, count, action_dim), generator=generator)
     if not stratified:
