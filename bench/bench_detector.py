@@ -2,15 +2,15 @@
 
 Run from the repository root:
   .venv/bin/python bench/bench_detector.py RESULTS_DIR_OR_RUN_JSON... [--threshold 8 10] [--drift 1.0]
-      [--min-spread 0.05 0.3] [--min-level 0 4] [--signal episode familiar local local_all] [--min-share 0 0.3]
+      [--min-spread 0.05 0.3] [--min-level 0 4] [--signal episode familiar local local_all local_sa] [--min-share 0 0.3]
   .venv/bin/python bench/bench_detector.py test/data/g_error_series.json
 
 A benchmark run JSON of a flow method carries `detector_signal` ([env step, G's error, its error on
-the episode's familiar transitions, their share, the local ratio on them and on every transition] of
-every dual-phase episode its fault monitor tested; adaptation.FaultMonitor.signals; older runs have
+the episode's familiar transitions, their share, the local ratio on them and on every transition, the
+share familiar by the arm's input (s, a) and the local ratio on those] of every dual-phase episode its fault monitor tested; adaptation.FaultMonitor.signals; older runs have
 shorter rows); a results directory is read as RESULTS_DIR/runs/*.json. --signal picks the value the
-test watches (the config's detector_signal: episode, familiar, local or local_all); familiar and
-local skip episodes with fewer than --min-share of their transitions familiar, as the monitor does.
+test watches (the config's detector_signal: episode, familiar, local, local_all or local_sa); familiar,
+local and local_sa skip episodes with fewer than --min-share of their transitions familiar, as the monitor does.
 The committed probe series (test/data/g_error_series.json, columns env_step, fault, g_error) is read
 too. For each setting it prints, over all series: the detections before a series' first fault switch
 (false alarms) against the env steps tested there, and the delay from each series' first switch to
@@ -99,7 +99,7 @@ def main() -> None:
     parser.add_argument("--signal", nargs="+", choices=DETECTOR_SIGNALS, default=["episode"],
                         help="what the test watches (the config's detector_signal)")
     parser.add_argument("--min-share", type=float, nargs="+", default=[0.0],
-                        help="familiar, local: skip episodes with a smaller share of familiar transitions")
+                        help="familiar, local, local_sa: skip episodes with a smaller share of familiar transitions")
     args = parser.parse_args()
     series = load(args.paths)
     if not series:

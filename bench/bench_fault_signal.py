@@ -8,7 +8,7 @@ holds its replay buffer) plays --episodes fresh episodes with its training actio
 no training, nothing stored) on the intact arm and under each fault, from the same reset seeds. For
 every transition it takes G's squared parent error and its novelty against the agent's buffer
 (adaptation.neighbourhood: familiar within FAMILIAR_RATIO), and for the episode the local ratio the
-monitor computes (adaptation.episode_signals). Each candidate per-episode statistic is then
+monitor computes (adaptation.episode_signals), and the same by the arm's input (s, a) (local_sa). Each candidate per-episode statistic is then
 summarised in log space, as the change test sees it: the intact episodes' median and robust spread
 (1.4826 x MAD), each fault's median shift in spreads, and the CUSUM's mean increment per fault
 episode, E[clip(z, +-3)] - drift (detector defaults), with h / increment, the episodes a fault needs
@@ -35,7 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent  # noqa: E402
-from winflow_ros.flownets.adaptation import FAMILIAR_RATIO, REFERENCE_SIZE, episode_signals, neighbourhood  # noqa: E402
+from winflow_ros.flownets.adaptation import (  # noqa: E402
+    FAMILIAR_RATIO, REFERENCE_SIZE, arm_input_neighbourhood, episode_signals, neighbourhood)
 from winflow_ros.flownets.detector import DetectorSettings  # noqa: E402
 from sim_bridge.faults import FaultSpec  # noqa: E402
 
@@ -58,6 +59,13 @@ class PlayedEpisode:
     parent_spread: np.ndarray  # the spread of the neighbours' parents (mean over state dimensions of their variance)
     local_ratio: float | None
     narrowed_angle: np.ndarray  # the angle of the reduced range's joint in each child state (rad)
+    arm_novelty: np.ndarray     # the same novelty by the arm's input (s, a) (adaptation.arm_input_neighbourhood)
+    arm_neighbour_errors: np.ndarray  # the mean error of the neighbours by (s, a)
+    local_sa_ratio: float | None
+
+    @property
+    def arm_familiar(self) -> np.ndarray:
+        return self.arm_novelty <= FAMILIAR_RATIO
 
     @property
     def familiar(self) -> np.ndarray:
@@ -98,6 +106,9 @@ STATISTICS: dict[str, Callable[[PlayedEpisode], float | None]] = {
     "familiar top-20% mean": _familiar(_top_mean),
     "familiar 90th percentile": _familiar(lambda errors: float(np.percentile(errors, 90))),
     "local ratio (local)": lambda episode: episode.local_ratio if episode.familiar.sum() >= 5 else None,
+    # Neighbours by the arm's input (s, a): a stopped joint starts from a familiar state and action.
+    "local ratio, neighbours by (s, a) (local_sa)": (
+        lambda episode: episode.local_sa_ratio if episode.arm_familiar.sum() >= 5 else None),
     "local median of per-transition ratios": _local(lambda fresh, stored: float(np.exp(np.median(
         _log_ratios(fresh, stored))))),
     "local mean of clipped log ratios": _local(lambda fresh, stored: float(np.exp(np.clip(
@@ -141,16 +152,19 @@ def episode_transitions(agent: WINFlowNetsAgent, fault: str, episodes: int, seed
             rows.append((obs, action, next_obs))
             obs, done = next_obs, bool(terminated or truncated)
         parent, action, child = (np.asarray(column, dtype=np.float32) for column in zip(*rows))
-        hood = neighbourhood(stored, action, child)
+        hood, arm_hood = neighbourhood(stored, action, child), arm_input_neighbourhood(stored, parent, action)
         tensors = (torch.from_numpy(parent), torch.from_numpy(action), torch.from_numpy(child))
         with torch.no_grad():
             errors = (agent.retrieval(tensors[2], tensors[1]) - tensors[0]).pow(2).mean(dim=-1).numpy()
             neighbour_errors = (agent.retrieval(hood.next_obs, hood.action) - hood.obs).pow(2).mean(dim=-1)
+            arm_errors = (agent.retrieval(arm_hood.next_obs, arm_hood.action) - arm_hood.obs).pow(2).mean(dim=-1)
         spread = hood.obs.var(dim=1).mean(dim=-1).numpy()
         joint = int(_ROM.joint.removeprefix("joint"))  # observation: cos q (2), sin q (2), ...
         angle = np.arctan2(child[:, 2 + joint], child[:, joint])
+        signals = episode_signals(agent.retrieval, *tensors, hood, arm_hood)
         found.append(PlayedEpisode(errors, hood.novelty, neighbour_errors.mean(dim=1).numpy(), spread,
-                                   episode_signals(agent.retrieval, *tensors, hood).local_ratio, angle))
+                                   signals.local_ratio, angle, arm_hood.novelty, arm_errors.mean(dim=1).numpy(),
+                                   signals.local_sa_ratio))
     return found
 
 
@@ -182,7 +196,10 @@ def per_transition(played: dict[str, list[PlayedEpisode]]) -> list[str]:
         touched = np.mean([limit.any() for limit in at_limit])
         novelty, log_ratio = np.concatenate([e.novelty for e in episodes]), np.concatenate(log_ratios)
         limit = np.concatenate(at_limit)
-        split = (f"at the limit: novelty {np.median(novelty[limit]):.2f}, log ratio {np.median(log_ratio[limit]):+.2f}"
+        arm_novelty = np.concatenate([e.arm_novelty for e in episodes])
+        arm_log_ratio = np.concatenate([_log_ratios(e.errors, e.arm_neighbour_errors) for e in episodes])
+        split = (f"at the limit: novelty {np.median(novelty[limit]):.2f} (by (s, a) {np.median(arm_novelty[limit]):.2f}), "
+                 f"log ratio {np.median(log_ratio[limit]):+.2f} (by (s, a) {np.median(arm_log_ratio[limit]):+.2f})"
                  if limit.any() else "at the limit: none")
         lines.append(f"{fault}: {limit.mean():.0%} of transitions at the limit, {touched:.0%} of episodes touch it; "
                      f"{split}; elsewhere novelty {np.median(novelty[~limit]):.2f}, log ratio "

@@ -209,7 +209,7 @@ def test_the_local_signal_ignores_new_states_and_faster_motion_and_finds_a_chang
                 record = monitor.observe_episode(retrieval, *transitions, step, 0, hood, signal=signal, min_share=0.2)
                 if record is not None:
                     found[signal].append(record["env_step"])
-        step_, error, familiar_error, share, local_ratio, local_all_ratio = monitor.signals[70]  # with novel states
+        step_, error, familiar_error, share, local_ratio, local_all_ratio, *_ = monitor.signals[70]  # novel states
         assert share == pytest.approx(0.7) and familiar_error < error and 0.7 < local_ratio < 1.4
         assert local_all_ratio > 4.0  # over every transition the new states count: it cannot tell them apart
         assert 0.7 < monitor.signals[150][4] < 1.4 and monitor.signals[-1][4] > 4.0 and monitor.signals[-1][5] > 4.0
@@ -218,6 +218,35 @@ def test_the_local_signal_ignores_new_states_and_faster_motion_and_finds_a_chang
     assert any(6_000 < at <= 9_000 for at in found["familiar"])  # faster motion does
     assert [at for at in found["local"] if at <= 9_000] == []  # not against the neighbours' error
     assert any(9_000 < at <= 9_500 for at in found["local"])  # the changed arm does, within 500 steps
+
+
+def test_local_sa_keeps_the_stopped_joint_that_the_familiar_cut_by_gs_input_drops():
+    """A joint stopped at a new limit: the arm starts from a familiar (s, a) and ends in a child state G has not
+    seen, so the stopped transitions are novel by G's input (s', a) and familiar by the arm's input (s, a).
+    Neighbours by (s, a) keep them and find the change; local (by G's input) leaves them out and does not."""
+    torch.manual_seed(0)
+    retrieval = RetrievalNetwork(10, 2, 16, 2)
+    found, records = {}, {}
+    for signal in ("local", "local_sa"):
+        rng = np.random.default_rng(3)
+        monitor, step, found[signal] = FaultMonitor(DetectorSettings()), 0, []
+        for stopped, episodes in ((0, 80), (20, 40)):  # then 20 of 50 transitions at the new limit
+            for _ in range(episodes):
+                step += 50
+                transitions, hood = _episode_with_neighbours(retrieval, rng, 0.05, 0.05, stopped)
+                if stopped:
+                    transitions[0][:stopped] += 0.5 * torch.randn(stopped, 10)  # not where the intact arm led
+                arm_hood = Neighbourhood(np.full(50, 0.5), hood.obs, hood.action, hood.next_obs)
+                record = monitor.observe_episode(retrieval, *transitions, step, 0, hood, arm_hood,
+                                                 signal=signal, min_share=0.3)
+                if record is not None:
+                    found[signal].append(record["env_step"])
+        records[signal] = monitor.signals
+    share_sa, ratio_sa = records["local_sa"][-1][6:]
+    assert share_sa == 1.0 and ratio_sa > 4.0 and 0.7 < records["local"][-1][4] < 1.4
+    assert 0.7 < records["local_sa"][60][7] < 1.4  # intact: about 1, as the ratio by G's input
+    assert found["local"] == []
+    assert len(found["local_sa"]) == 1 and 4_000 < found["local_sa"][0] <= 4_500
 
 
 def test_a_rise_below_min_level_rearms_the_change_test_without_a_detection():

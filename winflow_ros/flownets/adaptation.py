@@ -17,7 +17,11 @@ The local signal compares, on the familiar transitions, G's error on the fresh o
 their stored neighbours: about the same on an unchanged arm, however fast the arm moves or however
 exact G has become, and higher where the arm no longer does what it did there; local_all makes the
 same comparison over every transition (a joint held at a new limit puts the arm in states a little
-outside G's data, where only that fault shows). Which signal the tests watch is `detector_signal`
+outside G's data, where only that fault shows). local_sa finds the neighbours by the arm's own input
+(s, a) instead: a transition whose state and action the arm has seen before should lead where it led
+then, so G's error there should match its neighbours'; a joint stopped at a new limit starts from a
+familiar (s, a) and ends somewhere new, which the familiar cut by G's input (s', a) leaves out.
+Which signal the tests watch is `detector_signal`
 (a rise of a ratio counts from `detector_min_ratio`); every tested episode's values of all of them
 are recorded (`signals`, docs/learning.md, "Adapting to faults").
 
@@ -65,14 +69,15 @@ class BatchPlan:
 REFERENCE_SIZE = 8192   # stored transitions, evenly spaced, that stand for G's training data
 SPACING_PROBES = 256    # of them, whose nearest neighbours among the rest give the data's own spacing
 FAMILIAR_RATIO = 2.0    # a transition is familiar within this many spacings of the nearest stored one
-SHARE_TESTED = ("familiar", "local")  # signals of the familiar transitions only: skipped below min_share
-RATIO_SIGNALS = ("local", "local_all")  # about 1 on an unchanged arm, whatever G's accuracy: detector_min_ratio applies
+SHARE_TESTED = ("familiar", "local", "local_sa")  # signals of the familiar transitions only: skipped below min_share
+RATIO_SIGNALS = ("local", "local_all", "local_sa")  # about 1 on an unchanged arm, whatever G's accuracy: detector_min_ratio applies
 NEIGHBOURS = 4          # stored neighbours per fresh transition whose error G's error there is compared with
 _ERROR_FLOOR = 1e-6     # keeps the local ratio finite where G's error is zero
 
 
-# (env step, G's error, its error on the familiar transitions, their share, the local ratio on them and on all)
-SignalRecord = tuple[int, float, float | None, float | None, float | None, float | None]
+# (env step, G's error, its error on the familiar transitions, their share, the local ratio on them and on all,
+# the share familiar by the arm's input (s, a) and the local ratio on those)
+SignalRecord = tuple[int, float, float | None, float | None, float | None, float | None, float | None, float | None]
 
 
 @dataclass(frozen=True)
@@ -112,20 +117,33 @@ def nearest(reference_input: np.ndarray, episode_input: np.ndarray, count: int =
 
 def neighbourhood(stored: tuple[np.ndarray, np.ndarray, np.ndarray], action: np.ndarray,
                   next_obs: np.ndarray) -> Neighbourhood:
-    """Where the transitions (·, action, next_obs) lie among the stored (obs, action, next_obs)."""
+    """Where the transitions (·, action, next_obs) lie among the stored (obs, action, next_obs), by G's input (s', a)."""
+    return _neighbourhood(stored, np.concatenate([stored[2], stored[1]], axis=1), np.concatenate([next_obs, action], axis=1))
+
+
+def arm_input_neighbourhood(stored: tuple[np.ndarray, np.ndarray, np.ndarray], obs: np.ndarray,
+                            action: np.ndarray) -> Neighbourhood:
+    """Where the transitions (obs, action, ·) lie among the stored ones, by the arm's input (s, a)."""
+    return _neighbourhood(stored, np.concatenate([stored[0], stored[1]], axis=1), np.concatenate([obs, action], axis=1))
+
+
+def _neighbourhood(stored: tuple[np.ndarray, np.ndarray, np.ndarray], stored_key: np.ndarray,
+                   fresh_key: np.ndarray) -> Neighbourhood:
     old_obs, old_action, old_next_obs = stored
-    distance, index = nearest(np.concatenate([old_next_obs, old_action], axis=1),
-                              np.concatenate([next_obs, action], axis=1), NEIGHBOURS)
+    distance, index = nearest(stored_key, fresh_key, NEIGHBOURS)
     return Neighbourhood(distance, torch.from_numpy(old_obs[index]), torch.from_numpy(old_action[index]),
                          torch.from_numpy(old_next_obs[index]))
 
 
-def newest_episode_neighbourhood(buffer: EpisodeReplayBuffer, episode_length: int) -> Neighbourhood | None:
-    """The neighbourhood of the newest episode among the buffer's older transitions (None: too few yet)."""
+def newest_episode_neighbourhoods(buffer: EpisodeReplayBuffer,
+                                  episode_length: int) -> tuple[Neighbourhood, Neighbourhood] | None:
+    """The newest episode's neighbourhoods among the buffer's older transitions, by G's input and by the
+    arm's input (None: too few yet)."""
     if buffer.size - episode_length < SPACING_PROBES:
         return None
-    _, action, next_obs = buffer.last_transitions(episode_length)
-    return neighbourhood(buffer.spread_transitions(episode_length, REFERENCE_SIZE), action, next_obs)
+    obs, action, next_obs = buffer.last_transitions(episode_length)
+    stored = buffer.spread_transitions(episode_length, REFERENCE_SIZE)
+    return neighbourhood(stored, action, next_obs), arm_input_neighbourhood(stored, obs, action)
 
 
 @dataclass(frozen=True)
@@ -137,26 +155,30 @@ class EpisodeSignals:
     familiar_share: float | None
     local_ratio: float | None       # on the familiar transitions: sum of G's errors / sum of its neighbours' mean errors
     local_all_ratio: float | None   # the same over every transition of the episode
+    arm_familiar_share: float | None = None  # the share of transitions familiar by the arm's input (s, a)
+    local_sa_ratio: float | None = None      # the local ratio on those, against their neighbours by (s, a)
 
     def value(self, signal: str) -> float | None:
         return {"episode": self.error, "familiar": self.familiar_error, "local": self.local_ratio,
-                "local_all": self.local_all_ratio}[signal]
+                "local_all": self.local_all_ratio, "local_sa": self.local_sa_ratio}[signal]
 
     def tested(self, signal: str, min_share: float) -> float | None:
         """The value the tests watch for this signal, None where the episode is not tested (no value, or
         for the familiar-only signals fewer than min_share of its transitions familiar)."""
-        if signal in SHARE_TESTED and (self.familiar_share or 0.0) < min_share:
+        share = self.arm_familiar_share if signal == "local_sa" else self.familiar_share
+        if signal in SHARE_TESTED and (share or 0.0) < min_share:
             return None
         return self.value(signal)
 
     def as_record(self, env_step: int) -> SignalRecord:
-        return env_step, self.error, self.familiar_error, self.familiar_share, self.local_ratio, self.local_all_ratio
+        return (env_step, self.error, self.familiar_error, self.familiar_share, self.local_ratio, self.local_all_ratio,
+                self.arm_familiar_share, self.local_sa_ratio)
 
     @classmethod
     def from_record(cls, record: Sequence[Any]) -> tuple[int, EpisodeSignals]:
         """(env step, signals) of an as_record() row; older rows (checkpoints, run JSONs) lack the later values."""
         env_step, error, *optional = record
-        values = (list(optional) + [None] * 4)[:4]
+        values = (list(optional) + [None] * 6)[:6]
         return int(env_step), cls(float(error), *(None if value is None else float(value) for value in values))
 
 
@@ -167,21 +189,32 @@ def _transition_errors(retrieval: RetrievalNetwork, obs: torch.Tensor, action: t
 
 
 def episode_signals(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
-                    hood: Neighbourhood | None) -> EpisodeSignals:
-    """G's signals on a fresh episode's transitions (no gradient)."""
+                    hood: Neighbourhood | None, arm_hood: Neighbourhood | None = None) -> EpisodeSignals:
+    """G's signals on a fresh episode's transitions (no gradient); hood: its neighbourhood by G's input,
+    arm_hood: by the arm's input (either None where unknown: those signals are None)."""
     with torch.no_grad():
         error = float(retrieval_loss(retrieval, obs, action, next_obs))
         if hood is None:
             return EpisodeSignals(error, None, None, None, None)
         fresh = _transition_errors(retrieval, obs, action, next_obs)
-        stored = _transition_errors(retrieval, hood.obs, hood.action, hood.next_obs).mean(dim=1)
+        stored = _neighbour_errors(retrieval, hood)
         familiar = hood.familiar
-        share = float(familiar.float().mean())
-        all_ratio = _ratio(fresh, stored)
-        if not bool(familiar.any()):
-            return EpisodeSignals(error, None, share, None, all_ratio)
-        return EpisodeSignals(error, float(fresh[familiar].mean()), share, _ratio(fresh[familiar], stored[familiar]),
-                              all_ratio)
+        share, ratio = _familiar_ratio(fresh, stored, familiar)
+        familiar_error = float(fresh[familiar].mean()) if bool(familiar.any()) else None
+        arm_share, sa_ratio = (None, None) if arm_hood is None else _familiar_ratio(
+            fresh, _neighbour_errors(retrieval, arm_hood), arm_hood.familiar)
+        return EpisodeSignals(error, familiar_error, share, ratio, _ratio(fresh, stored), arm_share, sa_ratio)
+
+
+def _neighbour_errors(retrieval: RetrievalNetwork, hood: Neighbourhood) -> torch.Tensor:
+    """(n,) G's mean error on each fresh transition's stored neighbours."""
+    return _transition_errors(retrieval, hood.obs, hood.action, hood.next_obs).mean(dim=1)
+
+
+def _familiar_ratio(fresh: torch.Tensor, stored: torch.Tensor, familiar: torch.Tensor) -> tuple[float, float | None]:
+    """(the share of familiar transitions, the local ratio on them; None where none is)."""
+    share = float(familiar.float().mean())
+    return share, (_ratio(fresh[familiar], stored[familiar]) if bool(familiar.any()) else None)
 
 
 def _ratio(fresh: torch.Tensor, stored: torch.Tensor) -> float:
@@ -218,29 +251,30 @@ class FaultMonitor:
                      env_step: int, config: Any, precision: str) -> dict[str, Any] | None:
         """Test the episode just closed in buffer (not yet trained on); the detection record when a test fires."""
         obs, action, next_obs = buffer.last_transitions(episode_length)
-        hood = newest_episode_neighbourhood(buffer, episode_length)
+        hood, arm_hood = newest_episode_neighbourhoods(buffer, episode_length) or (None, None)
         with matmul_precision(precision):
             return self.observe_episode(
                 retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs),
-                env_step, config.adapt_steps if config.reaction else 0, hood,
+                env_step, config.adapt_steps if config.reaction else 0, hood, arm_hood,
                 signal=config.detector_signal, min_share=config.detector_min_share,
                 min_level=config.detector_min_ratio if config.detector_signal in RATIO_SIGNALS else 0.0,
             )
 
     def observe_episode(
         self, retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
-        env_step: int, react_for: int, hood: Neighbourhood | None = None, *,
+        env_step: int, react_for: int, hood: Neighbourhood | None = None, arm_hood: Neighbourhood | None = None, *,
         signal: str = "episode", min_share: float = 0.0, min_level: float = 0.0,
     ) -> dict[str, Any] | None:
         """Test one episode's transitions (before G trains on them); the detection record when a test fires.
 
-        react_for: env steps of reaction to start on a detection (0: detect only). hood: where the episode
-        lies in G's older data (None: not known; only the whole-episode error is recorded). signal: what
-        the tests watch (EpisodeSignals.value); with "familiar" or "local" an episode with fewer than
+        react_for: env steps of reaction to start on a detection (0: detect only). hood, arm_hood: where the
+        episode lies in G's older data by G's input and by the arm's (None: not known; only the whole-episode
+        error is recorded, or nothing by the arm's input). signal: what
+        the tests watch (EpisodeSignals.value); with "familiar", "local" or "local_sa" an episode with fewer than
         min_share of its transitions familiar is not tested. A rise none of whose episodes since the change
         point reaches min_level re-arms the change test without counting as a change.
         """
-        current = episode_signals(retrieval, obs, action, next_obs, hood)
+        current = episode_signals(retrieval, obs, action, next_obs, hood, arm_hood)
         self.signals.append(current.as_record(env_step))
         tested = current.tested(signal, min_share)
         if tested is None:
@@ -248,7 +282,7 @@ class FaultMonitor:
         detection: Detection | None = None
         kind = "change"
         if self.reference is not None:
-            before = episode_signals(self.reference, obs, action, next_obs, hood).value(signal)
+            before = episode_signals(self.reference, obs, action, next_obs, hood, arm_hood).value(signal)
             detection = self.revert.update(before, env_step) if before is not None else None
             kind = "revert"
         changed = self.change.update(tested, env_step)

@@ -39,7 +39,7 @@ RUNTIME_FIELDS = frozenset({
 FLOW_BATCHES = ("transitions", "episodes")
 INFLOW_EDGES = ("retrieved", "observed", "per_edge")
 OUTFLOW_SAMPLINGS = ("uniform", "stratified")
-DETECTOR_SIGNALS = ("episode", "familiar", "local", "local_all")
+DETECTOR_SIGNALS = ("episode", "familiar", "local", "local_all", "local_sa")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,11 +225,11 @@ class WINFlowNetsConfig:
     detector_min_spread: float = _positive(0.3, section=_FAULTS,
         help="floor of the CUSUM's spread estimate (log units; an unchanged arm's episodes vary at least this much)")
     detector_signal: str = _field("local", _Rule(str, choices=DETECTOR_SIGNALS), section=_FAULTS,
-        help="episode: G's error on the fresh episode; familiar: on its transitions where G has data; local: that against G's error on their stored neighbours; local_all: the same on every transition")
+        help="episode: G's error on the fresh episode; familiar: on its transitions where G has data; local: that against G's error on their stored neighbours; local_all: the same on every transition; local_sa: local with the neighbours found by the arm's input (s, a)")
     detector_min_share: float = _field(0.3, _Rule(float, 0.0, 1.0), section=_FAULTS,
-        help="familiar, local: episodes with a smaller share of familiar transitions are not tested")
+        help="familiar, local, local_sa: episodes with a smaller share of familiar transitions are not tested")
     detector_min_ratio: float = _field(4.0, _Rule(float, 0.0, None), section=_FAULTS,
-        help="local, local_all: a rise none of whose episodes since the change point reaches this ratio is not a change (the test re-arms)")
+        help="local, local_all, local_sa: a rise none of whose episodes since the change point reaches this ratio is not a change (the test re-arms)")
     reaction: bool = _field(True, _Rule(bool), section=_FAULTS,
         help="react to a detection (false: detect only)")
     adapt_steps: int = _int(5_000, 0, 10_000_000, section=_FAULTS,
