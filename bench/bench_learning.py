@@ -8,7 +8,7 @@ Run from the repository root:
       --config default: --config bigger_batch_K:flow_batch_episodes=16,flow_actions=99
   .venv/bin/python bench/bench_learning.py greedy --steps 100000 --eval-every 2500 --seeds 0 1 2 \
       --config avg:flow_layer_norm=true,flow_lr=0.002,greedy_average_rate=0.0001 [--jobs 3] [--out FILE]
-  .venv/bin/python bench/bench_learning.py agents results/normal/runs/*/agent-*.ckpt [--episodes 20] [--candidates M]
+  .venv/bin/python bench/bench_learning.py agents results/normal/runs/*/agent-*.ckpt [--episodes 20] [--candidates M] [--refine N]
   .venv/bin/python bench/bench_learning.py precision [results/normal/runs/*/agent-*.ckpt]
   .venv/bin/python bench/bench_learning.py outflow AGENT.ckpt ... [--states 256]
   .venv/bin/python bench/bench_learning.py curves CURVES.json ... [--reference NAME] [--merge NEW=OLD1,OLD2]
@@ -481,7 +481,8 @@ class GreedyPolicy:
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         agent = self._agent
         return select_action(self._network, np.asarray(obs, np.float32), agent.action_dim, agent.config.candidate_actions,
-                             agent.sampling_scale, False, True, self._generator, agent.precision)
+                             agent.sampling_scale, False, True, self._generator, agent.precision,
+                             agent.config.greedy_refine_actions)
 
 
 def greedy_run(job: tuple[str, dict[str, Any], int, int, int]) -> dict[str, Any]:
@@ -662,6 +663,7 @@ def mean_sampler_entropy(agent: WINFlowNetsAgent, states: torch.Tensor) -> float
 
 def bench_agents(args: argparse.Namespace) -> None:
     candidates = f", {args.candidates} candidates per action" if args.candidates else ""
+    candidates += f", greedy refined by {args.refine} more around the argmax" if args.refine is not None else ""
     print(f"saved agents on the {args.episodes} evaluation episodes (reset seeds {EVAL_SEED}...){candidates}: "
           "greedy (argmax of F) and sampled (actions drawn from F, as in training); the sampler's "
           f"differential entropy on 200 greedy states (uniform: {ACTION_DIM * math.log(2.0):.2f} nats; SAC's "
@@ -671,6 +673,8 @@ def bench_agents(args: argparse.Namespace) -> None:
         agent = WINFlowNetsAgent.load(path)
         if args.candidates:
             agent.config = agent.config.replace(candidate_actions=args.candidates)
+        if args.refine is not None:
+            agent.config = agent.config.replace(greedy_refine_actions=args.refine)
         greedy, sampled = policy_returns(agent, args.episodes)
         entropy = mean_sampler_entropy(agent, greedy_states(agent, 200))
         results.append((greedy, sampled, entropy))
@@ -729,6 +733,8 @@ def main() -> None:
     agents.add_argument("paths", nargs="+", help="agent checkpoints (e.g. a benchmark run's agent-final.ckpt)")
     agents.add_argument("--episodes", type=int, default=20)
     agents.add_argument("--candidates", type=int, default=None, help="M candidates per action (default: the agent's)")
+    agents.add_argument("--refine", type=int, default=None,
+                        help="greedy_refine_actions for the greedy episodes (default: the agent's)")
     precision = commands.add_parser("precision")
     precision.add_argument("paths", nargs="*", help="agent checkpoints (default: a fresh agent)")
     precision.add_argument("--states", type=int, default=200)

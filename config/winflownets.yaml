@@ -73,6 +73,7 @@ flow_beta_lr: 0.0003            # flow_beta_tuning: step on log beta per env ste
 inflow_edges: retrieved         # exp_return: observed edge + G's K parents in one inflow | observed (no G) | per_edge
 
 # sampling
+greedy_refine_actions: 0        # greedy actions: this many more candidates in a box of one candidate spacing around the argmax (0: none)
 greedy_average_rate: 0.0        # greedy actions from an average of F's weights, rate max(this, 1/n) per F update (0: from F)
 outflow_sampling: uniform       # exp_return: child actions independent | stratified (one in each cell of a grid of outflow_actions cells)
 outflow_local_actions: 0        # exp_return: child actions drawn near a_{t+1}, importance-sampled (0: a_{t+1} is one edge)

@@ -25,6 +25,7 @@ flow_eps: 1.0                   # CFlowNets' epsilon
 
 candidate_actions: 1000
 greedy_average_rate: 0.0         # greedy actions from F itself (the paper)
+greedy_refine_actions: 0         # the argmax over the M candidates only (the paper)
 flow_actions: 32                # K (exp_dense: uniform actions of inflow and outflow)
 outflow_actions: 8              # (exp_return only)
 outflow_sampling: uniform       # (exp_return only)

@@ -176,6 +176,42 @@ def test_deterministic_action_is_the_argmax_over_candidates():
     assert sharp[:, 0].mean() > 0.98
 
 
+def _tent_peak_agent(**changes) -> WINFlowNetsAgent:
+    """An agent whose F is -5 (|a_0 - 0.3| + |a_1 + 0.2|) in reward units: one peak, at (0.3, -0.2)."""
+    agent = WINFlowNetsAgent(small(variant="winflownets_v1", flow_layers=1, flow_beta=1.0, **changes), 10, 2)
+    with torch.no_grad():
+        agent.flow.state_in.weight.zero_()
+        agent.flow.action_in.weight.copy_(torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]
+                                                       + [[0.0, 0.0]] * 12))
+        agent.flow.state_in.bias.copy_(torch.tensor([-0.3, 0.3, 0.2, -0.2] + [0.0] * 12))
+        agent.flow.body[-1].weight.copy_(torch.tensor([[-5.0] * 4 + [0.0] * 12]))
+    return agent
+
+
+def test_greedy_refinement_searches_around_the_argmax_and_never_picks_a_worse_action():
+    peak = np.array([0.3, -0.2])
+    obs = np.zeros(10, np.float32)
+    distances = {}
+    for refine in (0, 256):
+        agent = _tent_peak_agent(candidate_actions=16, greedy_refine_actions=refine)
+        distances[refine] = np.array([np.abs(agent.act(obs, deterministic=True) - peak).sum() for _ in range(50)])
+    # 16 candidates in [-1, 1]^2 are half a unit apart; 256 more within one spacing of the best land far closer.
+    assert distances[256].mean() < 0.25 * distances[0].mean()
+    agent = _tent_peak_agent(candidate_actions=16)
+    for seed in range(20):  # the same first draws: the refined action is at least as good as the plain argmax
+        plain = select_action(agent.flow, obs, 2, 16, 1.0, False, True, torch.Generator().manual_seed(seed), "ieee")
+        refined = select_action(agent.flow, obs, 2, 16, 1.0, False, True, torch.Generator().manual_seed(seed), "ieee",
+                                refine=8)
+        assert np.abs(refined - peak).sum() <= np.abs(plain - peak).sum() + 1e-6
+        assert np.all(np.abs(refined) <= 1.0)
+    sampled = _tent_peak_agent(candidate_actions=16, greedy_refine_actions=256)
+    unrefined = _tent_peak_agent(candidate_actions=16)
+    # Training actions are draws from F over the M candidates, untouched by the greedy refinement.
+    assert np.array_equal(np.array([sampled.act(obs) for _ in range(20)]), np.array([unrefined.act(obs) for _ in range(20)]))
+    actor = sampled.make_actor()
+    assert actor._refine == 256
+
+
 def test_greedy_actions_take_the_average_of_f_and_the_actor_copies_it():
     agent = WINFlowNetsAgent(small(variant="winflownets_v1", greedy_average_rate=0.5), 10, 2)
     env = make_env(seed=0)

@@ -31,6 +31,7 @@ BAD_VALUES = {
     "flow_reward_scale": [0.0, -2.0],
     "flow_eps": [0.0, -1e-9],
     "candidate_actions": [0, 1.0, 1_000_001],
+    "greedy_refine_actions": [-1, 2.5, 1_000_001],
     "greedy_average_rate": [-0.1, 1.5, "fast", float("nan")],
     "flow_actions": [0, 2.5],
     "flow_hidden": [0, "128"],

@@ -34,6 +34,9 @@ def log_flow_scale(config: Any) -> float:
     return FLOW_LOSSES[config.flow_reward].log_flow_scale(config)
 
 
+REFINE_HALF_WIDTH = 1.0  # the greedy refinement's box around the best candidate, in candidate spacings
+
+
 def select_action(
     flow: FlowNetwork | FlowEnsemble,
     obs: np.ndarray,
@@ -44,24 +47,36 @@ def select_action(
     deterministic: bool,
     generator: torch.Generator,
     precision: str,
+    refine: int = 0,
 ) -> np.ndarray:
     """One action in [-1, 1]^A for state obs (F's products at `precision`, networks.matmul_precision).
 
     uniform (warm-up, pretrain, unless deterministic): a uniform action, which is what picking one of
     M uniform candidates uniformly gives. Otherwise M uniform candidates a_i, then the argmax of
     F(s, a_i) (deterministic) or a draw with P(a_i) proportional to the flow F(s, a_i), i.e.
-    softmax_i of the log-flows scale x F's output.
+    softmax_i of the log-flows scale x F's output. refine (deterministic only): that many more
+    candidates uniform in a box of REFINE_HALF_WIDTH candidate spacings (2 / M^(1/A)) around the
+    argmax, which is kept unless one of them has a larger flow: the precision of far more uniform
+    candidates near the maximum, at refine / M of the cost (refine 0 draws exactly what it drew before).
     """
     if uniform and not deterministic:
         return (torch.rand(action_dim, generator=generator) * 2.0 - 1.0).numpy()
     with torch.inference_mode(), matmul_precision(precision):
+        state = torch.from_numpy(obs).unsqueeze(0)
         candidate_actions = torch.rand((candidates, action_dim), generator=generator) * 2.0 - 1.0
-        log_flows = flow(torch.from_numpy(obs).unsqueeze(0), candidate_actions)
-        if deterministic:
-            index = int(torch.argmax(log_flows))
-        else:
+        log_flows = flow(state, candidate_actions)
+        if not deterministic:
             index = int(torch.multinomial(torch.softmax(scale * log_flows, dim=0), 1, generator=generator))
-        return candidate_actions[index].numpy().copy()
+            return candidate_actions[index].numpy().copy()
+        index = int(torch.argmax(log_flows))
+        best, best_flow = candidate_actions[index], log_flows[index]
+        if refine > 0:
+            half_width = REFINE_HALF_WIDTH * 2.0 / candidates ** (1.0 / action_dim)
+            nearby = (best + (torch.rand((refine, action_dim), generator=generator) * 2.0 - 1.0) * half_width).clamp(-1.0, 1.0)
+            nearby_flows = flow(state, nearby)
+            if bool(nearby_flows.max() > best_flow):
+                best = nearby[int(torch.argmax(nearby_flows))]
+        return best.numpy().copy()
 
 
 class FlowActor:
@@ -82,7 +97,8 @@ class FlowActor:
         flow = copy.deepcopy(agent.flow).requires_grad_(False)
         greedy = flow if agent.greedy_flow is agent.flow else copy.deepcopy(agent.greedy_flow).requires_grad_(False)
         self._flow, self._greedy, self._uniform, self._scale = flow, greedy, agent.acts_uniformly, agent.sampling_scale
-        self._candidates, self._precision = agent.config.candidate_actions, agent.precision
+        self._candidates, self._refine = agent.config.candidate_actions, agent.config.greedy_refine_actions
+        self._precision = agent.precision
 
     def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
         """As WINFlowNetsAgent.act, with the network of the last sync_from."""
@@ -90,5 +106,5 @@ class FlowActor:
         state = finite_vector("obs", obs, flow.state_dim, np.float32)
         return select_action(
             flow, state, self._action_dim, self._candidates, scale, uniform, deterministic, self._generator,
-            self._precision,
+            self._precision, self._refine,
         )

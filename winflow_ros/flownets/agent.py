@@ -195,7 +195,7 @@ class WINFlowNetsAgent(Checkpointable):
         generator, flow = (self._eval_rng, self.greedy_flow) if deterministic else (self._act_rng, self.flow)
         return select_action(
             flow, state, self.action_dim, self.config.candidate_actions, self.sampling_scale,
-            self.acts_uniformly, deterministic, generator, self.precision,
+            self.acts_uniformly, deterministic, generator, self.precision, self.config.greedy_refine_actions,
         )
 
     @property

@@ -29,7 +29,7 @@ RUNTIME_FIELDS = frozenset({
     "flow_beta", "discount", "target_update_rate", "control_cost", "flow_batch", "flow_batch_size", "inflow_edges",
     "outflow_actions", "outflow_sampling", "outflow_local_actions", "outflow_local_width", "outflow_refine_actions", "flow_nstep",
     "flow_recency", "flow_recency_min",
-    "flow_target_entropy", "flow_beta_lr", "candidate_actions",
+    "flow_target_entropy", "flow_beta_lr", "candidate_actions", "greedy_refine_actions",
     "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_target_rate", "adapt_retrieval_updates",
     "adapt_retrieval_recent_fraction", "adapt_replace_stale_edges", "adapt_sampling_temperature",
     "adapt_flow_updates_per_episode",
@@ -152,6 +152,8 @@ class WINFlowNetsConfig:
 
     candidate_actions: int = _int(1000, 1, 1_000_000, section=_SAMPLING,
         help="M: uniform candidates per action selection")
+    greedy_refine_actions: int = _int(0, 0, 1_000_000, section=_SAMPLING, probe=True,
+        help="greedy actions: this many more candidates in a box of one candidate spacing around the argmax (0: none)")
     greedy_average_rate: float = _field(0.0, _Rule(float, 0.0, 1.0), section=_SAMPLING, probe=True,
         help="greedy actions from an average of F's weights, rate max(this, 1/n) per F update (0: from F)")
     flow_actions: int = _int(4, 1, 100_000, section=_SAMPLING,
