@@ -59,14 +59,15 @@ def test_the_fault_phase_continues_with_the_normal_phase_buffer(method):
         # The flow methods' fault monitor: its detections (none in these few episodes, before its baseline is set).
         assert result["detections"] == []
         # The series the detector saw: G's error on each dual-phase episode, at that episode's env step,
-        # on its familiar transitions with their share, and the local ratios (None until the buffer is large enough).
+        # on its familiar transitions with their share, the local ratios, the share familiar by the arm's input
+        # (s, a) and the local ratio on those (None until the buffer is large enough).
         signal = result["detector_signal"]
         steps = [step for step, *_ in signal]
         assert len(steps) >= 2 and steps[-1] == NORMAL_STEPS + FAULT_STEPS
         assert all(later - earlier == 50 for earlier, later in zip(steps, steps[1:]))  # one per 50-step episode
-        assert all(len(entry) == 6 and entry[1] > 0 for entry in signal)
-        assert all(share is None or 0 <= share <= 1 for *_, share, _, _ in signal)
-        assert all(ratio is None or ratio > 0 for entry in signal for ratio in entry[4:])
+        assert all(len(entry) == 8 and entry[1] > 0 for entry in signal)
+        assert all(share is None or 0 <= share <= 1 for entry in signal for share in (entry[3], entry[6]))
+        assert all(ratio is None or ratio > 0 for entry in signal for ratio in (*entry[4:6], entry[7]))
     else:
         assert result["detections"] is None and result["detector_signal"] is None  # no detector
 
