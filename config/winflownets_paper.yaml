@@ -64,7 +64,7 @@ pretrain_updates: 2000
 detector_threshold: 8.0         # CUSUM threshold, in spreads of the log of the watched signal of a fresh episode
 detector_drift: 1.0             # CUSUM drift per episode, in spreads (below 3)
 detector_min_spread: 0.3        # floor of the CUSUM's spread estimate (log units; an unchanged arm's episodes vary at least this much)
-detector_signal: local          # episode: G's error on the fresh episode; familiar: on its transitions where G has data; local: that against G's error on their stored neighbours; local_all: the same on every transition; local_sa: local with the neighbours found by the arm's input (s, a)
+detector_signal: local_sa       # episode: G's error on the fresh episode; familiar: on its transitions where G has data; local: that against G's error on their stored neighbours; local_all: the same on every transition; local_sa: local with the neighbours found by the arm's input (s, a)
 detector_min_share: 0.3         # familiar, local, local_sa: episodes with a smaller share of familiar transitions are not tested
 detector_min_ratio: 4.0         # local, local_all, local_sa: a rise none of whose episodes since the change point reaches this ratio is not a change (the test re-arms)
 reaction: false               # react to a detection (false: detect only)

@@ -226,7 +226,7 @@ class WINFlowNetsConfig:
         help="CUSUM drift per episode, in spreads (below 3)")
     detector_min_spread: float = _positive(0.3, section=_FAULTS,
         help="floor of the CUSUM's spread estimate (log units; an unchanged arm's episodes vary at least this much)")
-    detector_signal: str = _field("local", _Rule(str, choices=DETECTOR_SIGNALS), section=_FAULTS,
+    detector_signal: str = _field("local_sa", _Rule(str, choices=DETECTOR_SIGNALS), section=_FAULTS,
         help="episode: G's error on the fresh episode; familiar: on its transitions where G has data; local: that against G's error on their stored neighbours; local_all: the same on every transition; local_sa: local with the neighbours found by the arm's input (s, a)")
     detector_min_share: float = _field(0.3, _Rule(float, 0.0, 1.0), section=_FAULTS,
         help="familiar, local, local_sa: episodes with a smaller share of familiar transitions are not tested")
