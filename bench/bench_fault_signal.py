@@ -36,7 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent  # noqa: E402
 from winflow_ros.flownets.adaptation import (  # noqa: E402
-    FAMILIAR_RATIO, REFERENCE_SIZE, arm_input_neighbourhood, episode_signals, neighbourhood)
+    FAMILIAR_RATIO, REFERENCE_SIZE, arm_input_neighbourhood, episode_signals, neighbour_errors, neighbourhood,
+    transition_errors)
 from winflow_ros.flownets.detector import DetectorSettings  # noqa: E402
 from sim_bridge.faults import FaultSpec  # noqa: E402
 
@@ -155,15 +156,15 @@ def episode_transitions(agent: WINFlowNetsAgent, fault: str, episodes: int, seed
         hood, arm_hood = neighbourhood(stored, action, child), arm_input_neighbourhood(stored, parent, action)
         tensors = (torch.from_numpy(parent), torch.from_numpy(action), torch.from_numpy(child))
         with torch.no_grad():
-            errors = (agent.retrieval(tensors[2], tensors[1]) - tensors[0]).pow(2).mean(dim=-1).numpy()
-            neighbour_errors = (agent.retrieval(hood.next_obs, hood.action) - hood.obs).pow(2).mean(dim=-1)
-            arm_errors = (agent.retrieval(arm_hood.next_obs, arm_hood.action) - arm_hood.obs).pow(2).mean(dim=-1)
+            errors = transition_errors(agent.retrieval, *tensors).numpy()
+            hood_errors = neighbour_errors(agent.retrieval, hood).numpy()
+            arm_errors = neighbour_errors(agent.retrieval, arm_hood).numpy()
         spread = hood.obs.var(dim=1).mean(dim=-1).numpy()
         joint = int(_ROM.joint.removeprefix("joint"))  # observation: cos q (2), sin q (2), ...
         angle = np.arctan2(child[:, 2 + joint], child[:, joint])
         signals = episode_signals(agent.retrieval, *tensors, hood, arm_hood)
-        found.append(PlayedEpisode(errors, hood.novelty, neighbour_errors.mean(dim=1).numpy(), spread,
-                                   signals.local_ratio, angle, arm_hood.novelty, arm_errors.mean(dim=1).numpy(),
+        found.append(PlayedEpisode(errors, hood.novelty, hood_errors, spread,
+                                   signals.local_ratio, angle, arm_hood.novelty, arm_errors,
                                    signals.local_sa_ratio))
     return found
 

@@ -81,3 +81,43 @@ def test_outflow_reports_every_estimator_of_a_saved_agent(tmp_path):
         "uniform 8", "uniform 16", "uniform 32", "uniform 64",
         "stratified 4x4", "stratified 4x6", "stratified 4x8", "stratified 8x8"]
 
+
+
+def test_value_check_splits_the_buffer_at_the_switch_and_reports_every_group(tmp_path):
+    """bench_value_check dates stored transitions by their age: the ones after the switch are exactly the newest."""
+    import importlib.util
+
+    import numpy as np
+
+    sys.path.insert(0, str(REPO))
+    from winflow_ros.env import task
+    from winflow_ros.env.gym_env import make_env
+    from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
+    from winflow_ros.flownets.trainer import run_episode
+
+    spec = importlib.util.spec_from_file_location("bench_value_check", REPO / "bench" / "bench_value_check.py")
+    value_check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(value_check)
+
+    config = WINFlowNetsConfig(flow_hidden=16, retrieval_hidden=16, candidate_actions=64, flow_updates_per_episode=2,
+                               warmup_steps=100)
+    agent = WINFlowNetsAgent(config, task.OBSERVATION_SIZE, task.ACTION_SIZE)
+    for fault, until in (("none", 150), ("reduced_rom", 250)):
+        env = make_env(fault, seed=0)
+        while agent.env_steps < until:
+            run_episode(env, agent)
+    groups = value_check.stored_groups(agent, switch_step=150)
+    _, _, newest_children = agent.flow_buffer.last_transitions(100)
+    after = np.concatenate([children for label, _, children in groups if label.startswith("after")])
+    assert len(after) == 100 and len(groups[0][2]) == 150
+    assert sorted(map(bytes, after)) == sorted(map(bytes, newest_children))
+    away, pinned = groups[1][2], groups[2][2]
+    assert value_check.at_limit(pinned).all() and not value_check.at_limit(away).any()
+
+    agent.save(tmp_path / "agent.ckpt")
+    result = subprocess.run([sys.executable, str(REPO / "bench" / "bench_value_check.py"), "agent.ckpt",
+                             "--switch-step", "150", "--episodes", "1"], cwd=tmp_path, env=dict(os.environ),
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "greedy under reduced_rom: return" in result.stdout
+    assert result.stdout.count("stored, ") == 3

@@ -69,7 +69,8 @@ class BatchPlan:
 REFERENCE_SIZE = 8192   # stored transitions, evenly spaced, that stand for G's training data
 SPACING_PROBES = 256    # of them, whose nearest neighbours among the rest give the data's own spacing
 FAMILIAR_RATIO = 2.0    # a transition is familiar within this many spacings of the nearest stored one
-SHARE_TESTED = ("familiar", "local", "local_sa")  # signals of the familiar transitions only: skipped below min_share
+# signals of the familiar transitions only, skipped below min_share: the EpisodeSignals field holding that share
+SHARE_TESTED = {"familiar": "familiar_share", "local": "familiar_share", "local_sa": "arm_familiar_share"}
 RATIO_SIGNALS = ("local", "local_all", "local_sa")  # about 1 on an unchanged arm, whatever G's accuracy: detector_min_ratio applies
 NEIGHBOURS = 4          # stored neighbours per fresh transition whose error G's error there is compared with
 _ERROR_FLOOR = 1e-6     # keeps the local ratio finite where G's error is zero
@@ -165,8 +166,7 @@ class EpisodeSignals:
     def tested(self, signal: str, min_share: float) -> float | None:
         """The value the tests watch for this signal, None where the episode is not tested (no value, or
         for the familiar-only signals fewer than min_share of its transitions familiar)."""
-        share = self.arm_familiar_share if signal == "local_sa" else self.familiar_share
-        if signal in SHARE_TESTED and (share or 0.0) < min_share:
+        if signal in SHARE_TESTED and (getattr(self, SHARE_TESTED[signal]) or 0.0) < min_share:
             return None
         return self.value(signal)
 
@@ -182,7 +182,7 @@ class EpisodeSignals:
         return int(env_step), cls(float(error), *(None if value is None else float(value) for value in values))
 
 
-def _transition_errors(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor,
+def transition_errors(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor,
                        next_obs: torch.Tensor) -> torch.Tensor:
     """G's squared parent error of each transition (mean over the state's dimensions), over any leading shape."""
     return (retrieval(next_obs, action) - obs).pow(2).mean(dim=-1)
@@ -196,19 +196,19 @@ def episode_signals(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torc
         error = float(retrieval_loss(retrieval, obs, action, next_obs))
         if hood is None:
             return EpisodeSignals(error, None, None, None, None)
-        fresh = _transition_errors(retrieval, obs, action, next_obs)
-        stored = _neighbour_errors(retrieval, hood)
+        fresh = transition_errors(retrieval, obs, action, next_obs)
+        stored = neighbour_errors(retrieval, hood)
         familiar = hood.familiar
         share, ratio = _familiar_ratio(fresh, stored, familiar)
         familiar_error = float(fresh[familiar].mean()) if bool(familiar.any()) else None
         arm_share, sa_ratio = (None, None) if arm_hood is None else _familiar_ratio(
-            fresh, _neighbour_errors(retrieval, arm_hood), arm_hood.familiar)
+            fresh, neighbour_errors(retrieval, arm_hood), arm_hood.familiar)
         return EpisodeSignals(error, familiar_error, share, ratio, _ratio(fresh, stored), arm_share, sa_ratio)
 
 
-def _neighbour_errors(retrieval: RetrievalNetwork, hood: Neighbourhood) -> torch.Tensor:
+def neighbour_errors(retrieval: RetrievalNetwork, hood: Neighbourhood) -> torch.Tensor:
     """(n,) G's mean error on each fresh transition's stored neighbours."""
-    return _transition_errors(retrieval, hood.obs, hood.action, hood.next_obs).mean(dim=1)
+    return transition_errors(retrieval, hood.obs, hood.action, hood.next_obs).mean(dim=1)
 
 
 def _familiar_ratio(fresh: torch.Tensor, stored: torch.Tensor, familiar: torch.Tensor) -> tuple[float, float | None]:
