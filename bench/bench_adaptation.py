@@ -177,7 +177,9 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--cache", default="/tmp/winflow_adaptation_cache", help="folder of the normal-phase agents")
     parser.add_argument("--out", default=None, help="write every curve and detection as JSON")
-    parser.add_argument("--from-json", default=None, help="print the tables of a saved --out file instead of running")
+    parser.add_argument("--from-json", nargs="+", default=None,
+                        help="print the tables of saved --out files instead of running (several: their runs merged, "
+                             "the normal phases counted once per seed)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     base = default_config().to_dict()  # read once: a config file edited during the run changes nothing
@@ -190,13 +192,20 @@ def main() -> None:
         zero_torque[fault] = levels["zero torque"]
         print(f"  {fault}: zero torque {levels['zero torque']:.2f}, uniform random {levels['uniform random']:.2f}")
     if args.from_json:
-        saved = json.loads(Path(args.from_json).read_text())
-        normals, runs = saved["normals"], saved["runs"]
+        normals, runs = merge_saved([json.loads(Path(path).read_text()) for path in args.from_json])
     else:
         normals, runs = run_all(args, base, configs)
     print(f"false alarms in the normal phases: {sum(n['false_alarms'] for n in normals)} over "
           f"{len(normals) * args.normal_steps} env steps")
     print_tables(runs, base, configs, zero_torque, args)
+
+
+def merge_saved(saved: list[dict[str, Any]]) -> tuple[list, list]:
+    """(normal phases, runs) of several --out files of one normal-phase cache: each seed's normal phase once, each
+    (config, fault, seed) run once (the later file's where both hold it)."""
+    normals = {normal["seed"]: normal for file in saved for normal in file["normals"]}
+    runs = {(run["name"], run["fault"], run["seed"]): run for file in saved for run in file["runs"]}
+    return list(normals.values()), list(runs.values())
 
 
 def run_all(args: argparse.Namespace, base: dict[str, Any], configs: list[tuple[str, dict[str, Any]]]) -> tuple[list, list]:

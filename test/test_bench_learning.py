@@ -1,4 +1,4 @@
-"""bench/bench_learning.py as a user runs it: a killed comparison leaves no run training."""
+"""The bench scripts as a user runs them: a killed comparison leaves no run training; the probes' own helpers."""
 from __future__ import annotations
 
 import json
@@ -85,8 +85,6 @@ def test_outflow_reports_every_estimator_of_a_saved_agent(tmp_path):
 
 def test_value_check_splits_the_buffer_at_the_switch_and_reports_every_group(tmp_path):
     """bench_value_check dates stored transitions by their age: the ones after the switch are exactly the newest."""
-    import importlib.util
-
     import numpy as np
 
     sys.path.insert(0, str(REPO))
@@ -95,9 +93,7 @@ def test_value_check_splits_the_buffer_at_the_switch_and_reports_every_group(tmp
     from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig
     from winflow_ros.flownets.trainer import run_episode
 
-    spec = importlib.util.spec_from_file_location("bench_value_check", REPO / "bench" / "bench_value_check.py")
-    value_check = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(value_check)
+    value_check = _bench_module("bench_value_check")
 
     config = WINFlowNetsConfig(flow_hidden=16, retrieval_hidden=16, candidate_actions=64, flow_updates_per_episode=2,
                                warmup_steps=100)
@@ -121,3 +117,26 @@ def test_value_check_splits_the_buffer_at_the_switch_and_reports_every_group(tmp
     assert result.returncode == 0, result.stderr
     assert "greedy under reduced_rom: return" in result.stdout
     assert result.stdout.count("stored, ") == 3
+
+
+def _bench_module(name: str):
+    import importlib.util
+
+    sys.path.insert(0, str(REPO / "bench"))  # as when run as a script: the probes import each other
+    spec = importlib.util.spec_from_file_location(name, REPO / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_adaptation_probe_merges_saved_files_counting_each_normal_phase_once():
+    merge_saved = _bench_module("bench_adaptation").merge_saved
+    normal = {"seed": 0, "path": "n0", "false_alarms": 1, "seconds": 1.0}
+    run = {"name": "default", "fault": "reduced_rom", "seed": 0, "curve": [[0, -5.0]]}
+    first = {"normals": [normal], "runs": [run, {**run, "name": "noreact"}]}
+    second = {"normals": [normal, {**normal, "seed": 1, "false_alarms": 0}],
+              "runs": [{**run, "curve": [[0, -6.0]]}, {**run, "seed": 1}]}
+    normals, runs = merge_saved([first, second])
+    assert sorted(n["seed"] for n in normals) == [0, 1] and sum(n["false_alarms"] for n in normals) == 1
+    assert sorted((r["name"], r["seed"]) for r in runs) == [("default", 0), ("default", 1), ("noreact", 0)]
+    assert next(r for r in runs if (r["name"], r["seed"]) == ("default", 0))["curve"] == [[0, -6.0]]
