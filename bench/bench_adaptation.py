@@ -250,6 +250,8 @@ def print_tables(runs: list[dict[str, Any]], base: dict[str, Any], configs: list
                              if fresh else ""))
         for name in [name for name, _ in configs] + references:
             mine = [run for run in fault_runs if run["name"] == name]
+            if not mine:  # merged files (--from-json) need not hold every config under every fault
+                continue
             finals = [final(run) for run in mine]
             line = f"  {name:20s} final {statistics.fmean(finals):7.2f} +- {statistics.pstdev(finals):.2f}"
             if not name.startswith("fresh"):  # a fresh learner has no switch: its curve starts at its first evaluation

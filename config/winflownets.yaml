@@ -61,7 +61,7 @@ adapt_steps: 5000               # env steps of reaction after a detection (0: no
 adapt_recent_fraction: 0.5      # share of each F and G batch drawn from the transitions since the change
 adapt_target_rate: 0.005        # Polyak rate of F's outflow copy while reacting
 adapt_retrieval_updates: 50     # G updates per episode while reacting (a short G warm-up on the new arm)
-adapt_retrieval_recent_fraction: 1.0  # share of each G batch drawn from the transitions since the change
+adapt_retrieval_recent_fraction: 0.5  # share of each G batch drawn from the transitions since the change (1: only those, and F's older edges get parents from a G with no data there)
 adapt_flow_updates_per_episode: 50  # F updates per episode while reacting
 
 # ==== probes and ablations: their defaults leave the method as it is ====

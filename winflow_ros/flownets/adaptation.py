@@ -33,9 +33,11 @@ keeps being replayed), F takes `adapt_flow_updates_per_episode` updates per epis
 `adapt_target_rate`, training actions are drawn at `adapt_sampling_temperature`, and with `adapt_replace_stale_edges`
 a step from before the change has G's retrieved parents (of the new arm) as its inflow instead of
 its observed, stale edge. From the detection until the next one, G's batches draw
-`adapt_retrieval_recent_fraction` of their transitions from those since the change, so G stays the
-model of the arm as it is (and the detector's baseline with it). What each part does is measured in
-docs/learning.md ("Adapting to faults").
+`adapt_retrieval_recent_fraction` of their transitions from those since the change, so G follows
+the arm as it is (and the detector's baseline with it). Only part of them: F's batches keep drawing
+child states from the whole buffer and take their parents from G, and a G fitted to the newest
+transitions alone has no data at the older ones (with 1.0 the flows collapsed under reduced ROM).
+What each part does is measured in docs/learning.md ("Adapting to faults").
 """
 from __future__ import annotations
 

@@ -242,8 +242,8 @@ class WINFlowNetsConfig:
         help="Polyak rate of F's outflow copy while reacting")
     adapt_retrieval_updates: int = _int(50, 0, 10_000, section=_FAULTS,
         help="G updates per episode while reacting (a short G warm-up on the new arm)")
-    adapt_retrieval_recent_fraction: float = _field(1.0, _Rule(float, 0.0, 1.0), section=_FAULTS,
-        help="share of each G batch drawn from the transitions since the change")
+    adapt_retrieval_recent_fraction: float = _field(0.5, _Rule(float, 0.0, 1.0), section=_FAULTS,
+        help="share of each G batch drawn from the transitions since the change (1: only those, and F's older edges get parents from a G with no data there)")
     adapt_replace_stale_edges: bool = _field(False, _Rule(bool), section=_FAULTS, probe=True,
         help="steps from before the change: G's retrieved parents instead of the observed edge")
     adapt_sampling_temperature: float = _field(1.0, _Rule(float, 1.0, 100.0), section=_FAULTS, probe=True,
