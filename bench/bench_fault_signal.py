@@ -46,7 +46,19 @@ _LOG_FLOOR = 1e-9
 _ERROR_FLOOR = 1e-6  # adaptation._ERROR_FLOOR
 LIMIT_MARGIN = 0.05  # rad: a child state this close to the reduced range's limit is "at the limit"
 HIGH_RATIO = 20.0    # a transition with a local ratio above this counts as one where G's model broke
-_ROM = FaultSpec()   # the catalogue's reduced range (joint1, [-1.5, 1.5])
+REDUCED_RANGE = FaultSpec()  # the catalogue's reduced range (joint1, [-1.5, 1.5])
+NARROWED_JOINT = int(REDUCED_RANGE.joint.removeprefix("joint"))  # its joint's index (and its actuator's)
+
+
+def narrowed_angle(states: np.ndarray) -> np.ndarray:
+    """The reduced range's joint angle in Reacher observations (cos q (2), sin q (2), ...), over any leading shape."""
+    return np.arctan2(states[..., 2 + NARROWED_JOINT], states[..., NARROWED_JOINT])
+
+
+def at_limit(angle: np.ndarray) -> np.ndarray:
+    """Whether each angle lies within LIMIT_MARGIN of the reduced range's limits, or beyond them."""
+    low, high = REDUCED_RANGE.joint_range
+    return (angle <= low + LIMIT_MARGIN) | (angle >= high - LIMIT_MARGIN)
 
 
 @dataclass(frozen=True)
@@ -160,8 +172,7 @@ def episode_transitions(agent: WINFlowNetsAgent, fault: str, episodes: int, seed
             hood_errors = neighbour_errors(agent.retrieval, hood).numpy()
             arm_errors = neighbour_errors(agent.retrieval, arm_hood).numpy()
         spread = hood.obs.var(dim=1).mean(dim=-1).numpy()
-        joint = int(_ROM.joint.removeprefix("joint"))  # observation: cos q (2), sin q (2), ...
-        angle = np.arctan2(child[:, 2 + joint], child[:, joint])
+        angle = narrowed_angle(child)
         signals = episode_signals(agent.retrieval, *tensors, hood, arm_hood)
         found.append(PlayedEpisode(errors, hood.novelty, hood_errors, spread,
                                    signals.local_ratio, angle, arm_hood.novelty, arm_errors,
@@ -188,15 +199,14 @@ def summarise(values: dict[str, list[float]], settings: DetectorSettings) -> lis
 
 def per_transition(played: dict[str, list[PlayedEpisode]]) -> list[str]:
     """One line per fault: where the reduced range's limit is touched, and how often G's model breaks."""
-    low, high = _ROM.joint_range
     lines = []
     for fault, episodes in played.items():
-        at_limit = [(e.narrowed_angle <= low + LIMIT_MARGIN) | (e.narrowed_angle >= high - LIMIT_MARGIN) for e in episodes]
+        limits = [at_limit(e.narrowed_angle) for e in episodes]
         log_ratios = [_log_ratios(e.errors, e.neighbour_errors) for e in episodes]
         counts = np.array([np.sum(ratios > math.log(HIGH_RATIO)) for ratios in log_ratios])
-        touched = np.mean([limit.any() for limit in at_limit])
+        touched = np.mean([limit.any() for limit in limits])
         novelty, log_ratio = np.concatenate([e.novelty for e in episodes]), np.concatenate(log_ratios)
-        limit = np.concatenate(at_limit)
+        limit = np.concatenate(limits)
         arm_novelty = np.concatenate([e.arm_novelty for e in episodes])
         arm_log_ratio = np.concatenate([_log_ratios(e.errors, e.arm_neighbour_errors) for e in episodes])
         split = (f"at the limit: novelty {np.median(novelty[limit]):.2f} (by (s, a) {np.median(arm_novelty[limit]):.2f}), "
@@ -229,7 +239,7 @@ def main() -> None:
             for fault in FAULTS:
                 pooled[name][fault] += values[fault]
             print(f"  {name}: " + "; ".join(summarise(values, settings)))
-        print("  per transition (reduced range: " + f"{_ROM.joint} in [{_ROM.joint_range[0]:g}, {_ROM.joint_range[1]:g}]):")
+        print("  per transition (reduced range: " + f"{REDUCED_RANGE.joint} in [{REDUCED_RANGE.joint_range[0]:g}, {REDUCED_RANGE.joint_range[1]:g}]):")
         for line in per_transition(played):
             print(f"    {line}")
     if len(args.agents) > 1:

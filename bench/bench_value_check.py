@@ -9,9 +9,9 @@ Each saved WINFlowNets agent (a benchmark or bench_adaptation checkpoint: it hol
    nothing stored). At each step F's maximum over a GRID x GRID grid of actions is compared with the
    discounted return that follows in the episode (gamma = the agent's discount). Every reward is <= 0,
    so the true value is at most that return: a positive gap is over-valuation. Printed: the greedy
-   return, the median gap at all steps, at steps whose state has the narrowed joint within LIMIT_MARGIN
-   of the reduced range's limit (with the share of them whose action pushes the joint further into the
-   stop, which only costs torque), and elsewhere.
+   return, the median gap at all steps, at steps whose state has the narrowed joint within
+   bench_fault_signal's LIMIT_MARGIN of the reduced range's limit (with the share of them whose action
+   pushes the joint further into the stop, which only costs torque), and elsewhere.
 2. takes up to SPREAD stored transitions, evenly spaced, from the buffer, each dated by its env step,
    and splits them into those before --switch-step and those after it. The ones after are split again
    by whether the child state sits at the limit. For each group it prints F's maximum over the grid at
@@ -32,34 +32,25 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench_fault_signal import NARROWED_JOINT, REDUCED_RANGE, at_limit, narrowed_angle  # noqa: E402
 from winflow_ros.benchmark.spec import DEFAULT_EVAL_SEED  # noqa: E402
 from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent  # noqa: E402
-from sim_bridge.faults import FaultSpec  # noqa: E402
 
 GRID = 32            # actions per dimension of the grid F's maximum is taken over
 SPREAD = 8192        # stored transitions examined
 PARENT_DRAWS = 4     # uniform actions per stored child state whose parents G retrieves
-LIMIT_MARGIN = 0.05  # rad: a state this close to the reduced range's limit (or beyond it) is "at the limit"
 _CHUNK = 256         # states per batched F evaluation
-_ROM = FaultSpec()   # the catalogue's reduced range (joint1, [-1.5, 1.5])
 
 
-def joint_angle(states: np.ndarray) -> np.ndarray:
-    """The narrowed joint's angle of Reacher observations (cos q (2), sin q (2), ...)."""
-    joint = int(_ROM.joint.removeprefix("joint"))
-    return np.arctan2(states[..., 2 + joint], states[..., joint])
-
-
-def at_limit(states: np.ndarray) -> np.ndarray:
-    low, high = _ROM.joint_range
-    angle = joint_angle(states)
-    return (angle >= high - LIMIT_MARGIN) | (angle <= low + LIMIT_MARGIN)
+def state_at_limit(states: np.ndarray) -> np.ndarray:
+    """Whether each state has the narrowed joint at (within bench_fault_signal.LIMIT_MARGIN of) or beyond its limit."""
+    return at_limit(narrowed_angle(states))
 
 
 def beyond_range(states: np.ndarray) -> np.ndarray:
-    low, high = _ROM.joint_range
-    angle = joint_angle(states)
+    low, high = REDUCED_RANGE.joint_range
+    angle = narrowed_angle(states)
     return (angle > high) | (angle < low)
 
 
@@ -84,7 +75,6 @@ def greedy_gaps(agent: WINFlowNetsAgent, fault: str, episodes: int) -> tuple[flo
     """(mean greedy return, each step's F max minus the discounted return that follows, whether it is at the
     limit, whether its action pushes the narrowed joint further into the limit)."""
     env = make_env(fault=fault, seed=DEFAULT_EVAL_SEED)
-    joint = int(_ROM.joint.removeprefix("joint"))  # actuator i drives joint i; a positive torque raises its angle
     returns, gaps, limit, pushing = [], [], [], []
     for episode in range(episodes):
         obs, _ = env.reset(seed=DEFAULT_EVAL_SEED + episode)
@@ -92,7 +82,7 @@ def greedy_gaps(agent: WINFlowNetsAgent, fault: str, episodes: int) -> tuple[flo
         while not done:
             states.append(obs)
             action = agent.act(obs, deterministic=True)
-            pushing.append(action[joint] * joint_angle(obs) > 0)
+            pushing.append(action[NARROWED_JOINT] * narrowed_angle(obs) > 0)  # a positive torque raises the angle
             obs, reward, terminated, truncated, _ = env.step(action)
             rewards.append(float(reward))
             done = bool(terminated or truncated)
@@ -103,7 +93,7 @@ def greedy_gaps(agent: WINFlowNetsAgent, fault: str, episodes: int) -> tuple[flo
         visited = np.asarray(states, dtype=np.float32)
         returns.append(sum(rewards))
         gaps.append(max_flow(agent, visited) - to_go)
-        limit.append(at_limit(visited))
+        limit.append(state_at_limit(visited))
     return float(np.mean(returns)), np.concatenate(gaps), np.concatenate(limit), np.asarray(pushing)
 
 
@@ -115,7 +105,7 @@ def stored_groups(agent: WINFlowNetsAgent, switch_step: int) -> list[tuple[str, 
     # spread_transitions is newest first, evenly spaced over the buffer: position i is about this many steps old
     age = np.linspace(0, buffer.size - 1, len(obs)).round()
     after = age < agent.env_steps - switch_step
-    pinned = at_limit(next_obs)
+    pinned = state_at_limit(next_obs)
     return [(label, obs[mask], next_obs[mask]) for label, mask in (
         ("before the switch", ~after), ("after, away from the limit", after & ~pinned),
         ("after, child at the limit", after & pinned))]

@@ -82,7 +82,6 @@ def test_outflow_reports_every_estimator_of_a_saved_agent(tmp_path):
         "stratified 4x4", "stratified 4x6", "stratified 4x8", "stratified 8x8"]
 
 
-
 def test_value_check_splits_the_buffer_at_the_switch_and_reports_every_group(tmp_path):
     """bench_value_check dates stored transitions by their age: the ones after the switch are exactly the newest."""
     import numpy as np
@@ -108,7 +107,7 @@ def test_value_check_splits_the_buffer_at_the_switch_and_reports_every_group(tmp
     assert len(after) == 100 and len(groups[0][2]) == 150
     assert sorted(map(bytes, after)) == sorted(map(bytes, newest_children))
     away, pinned = groups[1][2], groups[2][2]
-    assert value_check.at_limit(pinned).all() and not value_check.at_limit(away).any()
+    assert value_check.state_at_limit(pinned).all() and not value_check.state_at_limit(away).any()
 
     agent.save(tmp_path / "agent.ckpt")
     result = subprocess.run([sys.executable, str(REPO / "bench" / "bench_value_check.py"), "agent.ckpt",

@@ -185,7 +185,7 @@ class EpisodeSignals:
 
 
 def transition_errors(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor,
-                       next_obs: torch.Tensor) -> torch.Tensor:
+                      next_obs: torch.Tensor) -> torch.Tensor:
     """G's squared parent error of each transition (mean over the state's dimensions), over any leading shape."""
     return (retrieval(next_obs, action) - obs).pow(2).mean(dim=-1)
 
