@@ -55,7 +55,7 @@ detector_drift: 1.0             # CUSUM drift per episode, in spreads (below 3)
 detector_min_spread: 0.3        # floor of the CUSUM's spread estimate (log units; an unchanged arm's episodes vary at least this much)
 detector_signal: local_sa       # episode: G's error on the fresh episode; familiar: on its transitions where G has data; local: that against G's error on their stored neighbours; local_all: the same on every transition; local_sa: local with the neighbours found by the arm's input (s, a)
 detector_min_share: 0.3         # familiar, local, local_sa: episodes with a smaller share of familiar transitions are not tested
-detector_min_ratio: 4.0         # local, local_all, local_sa: a rise none of whose episodes since the change point reaches this ratio is not a change (the test re-arms)
+detector_min_ratio: 8.0         # local, local_all, local_sa: a rise none of whose episodes since the change point reaches this ratio is not a change (the test re-arms)
 reaction: true                  # react to a detection (false: detect only)
 adapt_steps: 5000               # env steps of reaction after a detection (0: none)
 adapt_recent_fraction: 0.5      # share of each F and G batch drawn from the transitions since the change
@@ -91,5 +91,5 @@ flow_recency: 1.0               # ERE's eta: F update k of K in an episode draws
 flow_recency_min: 5000          # ERE's c_min: the smallest recent window of F's batches (flow_recency < 1)
 
 # fault detection on G's error (CUSUM) and the reaction to a detection (docs/learning.md, "Adapting to faults")
-adapt_replace_stale_edges: false  # steps from before the change: G's retrieved parents instead of the observed edge
+adapt_stale_inflow: both        # from a detection on, F's inflow at steps from before the change: both (the observed edge and G's parents), observed (the observed edge only: G follows the arm since the change), retrieved (G's parents only), familiar (both where the step's child state lies near data since the change, else observed)
 adapt_sampling_temperature: 1.0  # training actions drawn from softmax(beta F / this) while reacting (1: as always)

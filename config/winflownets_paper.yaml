@@ -73,6 +73,6 @@ adapt_recent_fraction: 0.5      # share of each F and G batch drawn from the tra
 adapt_target_rate: 0.005        # Polyak rate of F's outflow copy while reacting
 adapt_retrieval_updates: 50     # G updates per episode while reacting (a short G warm-up on the new arm)
 adapt_retrieval_recent_fraction: 1.0  # share of each G batch drawn from the transitions since the change
-adapt_replace_stale_edges: false # steps from before the change: G's retrieved parents instead of the observed edge
+adapt_stale_inflow: both        # from a detection on, F's inflow at steps from before the change: both (the observed edge and G's parents), observed (the observed edge only: G follows the arm since the change), retrieved (G's parents only), familiar (both where the step's child state lies near data since the change, else observed)
 adapt_sampling_temperature: 1.0 # training actions drawn from softmax(beta F / this) while reacting (1: as always)
 adapt_flow_updates_per_episode: 4   # F updates per episode while reacting

@@ -139,3 +139,22 @@ def test_adaptation_probe_merges_saved_files_counting_each_normal_phase_once():
     assert sorted(n["seed"] for n in normals) == [0, 1] and sum(n["false_alarms"] for n in normals) == 1
     assert sorted((r["name"], r["seed"]) for r in runs) == [("default", 0), ("default", 1), ("noreact", 0)]
     assert next(r for r in runs if (r["name"], r["seed"]) == ("default", 0))["curve"] == [[0, -6.0]]
+
+
+def test_coverage_keeps_old_states_inside_the_reduced_range_and_drops_those_far_beyond_it():
+    """bench_coverage on Reacher-like child states (cos q, sin q, target, velocities, fingertip - target, 0), both
+    angles uniform over the circle: the states inside the range are covered by a spread of themselves, hardly
+    any of those 0.7 rad or more beyond it."""
+    import numpy as np
+
+    coverage = _bench_module("bench_coverage")
+    rng = np.random.default_rng(0)
+    count = 20_000
+    angles = rng.uniform(-np.pi, np.pi, (count, 2))
+    target, velocity = rng.uniform(-0.2, 0.2, (count, 2)), rng.normal(0.0, 1.0, (count, 2))
+    tip = 0.1 * np.stack([np.cos(angles[:, 0]) + np.cos(angles.sum(1)), np.sin(angles[:, 0]) + np.sin(angles.sum(1))], 1)
+    states = np.concatenate([np.cos(angles), np.sin(angles), target, velocity, tip - target, np.zeros((count, 1))], 1)
+    beyond, rows = coverage.coverage_by_angle(states, 2048)
+    assert abs(beyond - (1 - 1.5 / np.pi)) < 0.02
+    shares = {low: share for low, _, _, share in rows}
+    assert min(shares[0.0], shares[1.0]) > 0.8 and shares[2.2] < 0.05, shares

@@ -72,7 +72,7 @@ BAD_VALUES = {
     "adapt_target_rate": [0, 1.5],
     "adapt_retrieval_updates": [-1, 2.0],
     "adapt_retrieval_recent_fraction": [-0.5, 2.0],
-    "adapt_replace_stale_edges": ["true", 0],
+    "adapt_stale_inflow": ["all", True, ""],
     "adapt_sampling_temperature": [0.5, 0, 101.0],
     "adapt_flow_updates_per_episode": [-1, 1.5],
 }
@@ -146,6 +146,17 @@ def test_dict_round_trip_and_unknown_keys_refused():
         config.replace(colour="red")
     with pytest.raises(ValueError, match="must be a mapping"):
         WINFlowNetsConfig.from_dict([("seed", 1)])
+
+
+def test_a_record_of_before_the_rename_of_adapt_replace_stale_edges_reads_as_adapt_stale_inflow():
+    """Checkpoints and run records written before the rename hold the bool; anything else is still refused."""
+    record = WINFlowNetsConfig().to_dict()
+    del record["adapt_stale_inflow"]
+    for old, new in ((True, "retrieved"), (False, "both")):
+        config = WINFlowNetsConfig.from_dict({**record, "adapt_replace_stale_edges": old})
+        assert config.adapt_stale_inflow == new
+    with pytest.raises(ValueError, match="unknown config field.*adapt_replace_stale_edges"):
+        WINFlowNetsConfig.from_dict({"adapt_replace_stale_edges": "yes"})
 
 
 def test_replace_is_a_validated_copy():

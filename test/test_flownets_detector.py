@@ -126,19 +126,20 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
     class Config:
         reaction, target_update_rate, retrieval_updates_per_episode = True, 0.005, 10
         adapt_recent_fraction, adapt_target_rate, adapt_retrieval_updates = 0.5, 0.02, 40
-        adapt_retrieval_recent_fraction, adapt_replace_stale_edges = 1.0, True
+        adapt_retrieval_recent_fraction, adapt_stale_inflow = 1.0, "observed"
         flow_updates_per_episode, adapt_flow_updates_per_episode = 50, 100
 
     during = monitor.plan(Config, records[1]["env_step"] + 100, buffer_size=10_000)
     assert during.recent_window == records[1]["env_step"] + 100 - records[1]["change_step"]
     assert (during.recent_fraction, during.target_update_rate, during.retrieval_updates) == (0.5, 0.02, 40)
-    assert (during.retrieval_recent_fraction, during.replace_stale_edges, during.flow_updates) == (1.0, True, 100)
+    assert (during.retrieval_recent_fraction, during.stale_inflow, during.flow_updates) == (1.0, "observed", 100)
     after = monitor.plan(Config, records[1]["env_step"] + 2_000, buffer_size=10_000)
-    # After the reaction only G keeps its share of transitions since the change, at the usual update count.
+    # After the reaction G keeps its share of transitions since the change, at the usual update count, and F's
+    # older steps their inflow.
     assert (after.recent_window, after.recent_fraction, after.retrieval_recent_fraction) == (
         records[1]["env_step"] + 2_000 - records[1]["change_step"], 0.0, 1.0)
-    assert (after.target_update_rate, after.retrieval_updates, after.replace_stale_edges, after.flow_updates) == (
-        0.005, 10, False, 50)
+    assert (after.target_update_rate, after.retrieval_updates, after.stale_inflow, after.flow_updates) == (
+        0.005, 10, "observed", 50)
     Config.reaction = False
     assert monitor.plan(Config, records[1]["env_step"] + 100, buffer_size=10_000).recent_window == 0
 

@@ -139,13 +139,15 @@ def test_retrieval_loss_by_hand():
     assert retrieval_loss(retrieval, obs, torch.zeros(2, 1), next_obs).item() == pytest.approx(0.25)
 
 
-@pytest.mark.parametrize("inflow_edges", ["retrieved", "observed", "per_edge", "retrieved, stale dropped"])
+@pytest.mark.parametrize("inflow_edges", ["retrieved", "observed", "per_edge", "retrieved, stale retrieved",
+                                          "retrieved, stale observed"])
 def test_soft_flow_matching_loss_equals_a_loop_over_states_and_edges(inflow_edges: str):
     """An independent scalar re-computation of the exp_return loss: discount 1 (a terminal's outflow is 0) and 0.9.
 
-    "retrieved, stale dropped": the reaction's loss, where a stale step's inflow holds G's parents only."""
-    drop_stale = inflow_edges.endswith("stale dropped")
-    inflow_edges = inflow_edges.split(",")[0]
+    "stale retrieved" / "stale observed": the reaction's loss, where a stale step's inflow holds G's parents
+    only / its observed edge only."""
+    inflow_edges, _, stale_inflow = inflow_edges.partition(", stale ")
+    stale_inflow = stale_inflow or "both"
     flow, retrieval = _tiny_networks()
     target = FlowNetwork(2, 1, hidden=4, layers=1)
     rng = np.random.default_rng(1)
@@ -163,7 +165,7 @@ def test_soft_flow_matching_loss_equals_a_loop_over_states_and_edges(inflow_edge
     for discount in (1.0, 0.9):
         generator = torch.Generator().manual_seed(5)
         replay = torch.Generator().set_state(generator.get_state())
-        settings = SoftFlowSettings(beta, discount, cost, K, K + 1, inflow_edges, drop_stale_observed=drop_stale)
+        settings = SoftFlowSettings(beta, discount, cost, K, K + 1, inflow_edges, stale_inflow=stale_inflow)
         loss = soft_flow_matching_loss(flow, target, retrieval, batch, settings, generator)
         parent_u = torch.rand((size, length, K, 1), generator=replay) * 2.0 - 1.0
         child_u = torch.rand((size, length, K + 1, 1), generator=replay) * 2.0 - 1.0
@@ -183,8 +185,9 @@ def test_soft_flow_matching_loss_equals_a_loop_over_states_and_edges(inflow_edge
                         children.append(math.exp(beta * f(target, s_next, next_action[b, t])))
                     value = math.log(sum(children) / len(children)) / beta
                     outflow = discount * value if discount < 1 else (0.0 if terminal[b, t] else value)
-                    edges = [] if drop_stale and stale[b, t] else [f(flow, obs[b, t], action[b, t]) - float(reward[b, t])]
-                    for k in range(K if inflow_edges != "observed" else 0):
+                    kept = "both" if not stale[b, t] else stale_inflow
+                    edges = [] if kept == "retrieved" else [f(flow, obs[b, t], action[b, t]) - float(reward[b, t])]
+                    for k in range(K if inflow_edges != "observed" and kept != "observed" else 0):
                         u = parent_u[b, t, k]
                         parent = retrieval(s_next.reshape(1, 2), u.reshape(1, 1))
                         edges.append(f(flow, parent, u) - (-float(distance[b, t]) - cost * float(u) ** 2))

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from winflow_ros.flownets import FLOW_REWARDS, WINFlowNetsConfig
-from winflow_ros.flownets.adaptation import BatchPlan, FaultMonitor, detector_settings
+from winflow_ros.flownets.adaptation import BatchPlan, FaultMonitor, StoredInputs, detector_settings
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.flow_update import FlowUpdate, emphasised_window
 from winflow_ros.flownets.losses import FLOW_LOSSES
@@ -79,7 +79,7 @@ def test_emphasised_replay_narrows_the_window_over_an_episodes_updates_and_keeps
 
 def test_flow_batches_follow_the_emphasised_window_and_stay_uniform_without_it():
     buffer = filled_buffer(100)  # obs[0] of a transition is its index: the newest is 99
-    plan = BatchPlan(0, 0.0, 0.0, False, 0.005, 10, 10)
+    plan = BatchPlan(0, 0.0, 0.0, "both", 0.005, 10, 10)
 
     def first_obs(config: WINFlowNetsConfig, update: int) -> np.ndarray:
         flow_update = FlowUpdate(FlowNetwork(3, 1, 8, 1), 1e-3, buffer, np.random.default_rng(0),
@@ -97,6 +97,49 @@ def test_flow_batches_follow_the_emphasised_window_and_stay_uniform_without_it()
     assert np.array_equal(uniform, expected)   # flow_recency 1: exactly the uniform sampler's stream
 
 
+@pytest.mark.parametrize("stale_inflow", ["both", "observed"])
+def test_after_the_reaction_f_draws_uniformly_and_marks_the_steps_before_the_change_for_their_inflow(stale_inflow):
+    """BatchPlan after the reaction: no recent share in F's batches, so they are the uniform sampler's stream;
+    with a stale inflow other than both they still carry which steps are older than the window."""
+    buffer = filled_buffer(100)  # obs[0] of a transition is its index: the newest is 99
+    plan = BatchPlan(30, 0.0, 0.5, stale_inflow, 0.005, 10, 10)
+    flow_update = FlowUpdate(FlowNetwork(3, 1, 8, 1), 1e-3, buffer, np.random.default_rng(0), torch.Generator(), "ieee")
+    batch = flow_update._sample(WINFlowNetsConfig(flow_batch_size=500), plan, 1, 0, 10)
+    drawn = batch.obs[:, 0, 0].numpy()
+    assert np.array_equal(drawn, buffer.sample_steps(500, np.random.default_rng(0)).obs[:, 0, 0])
+    expected_stale = drawn < 70 if stale_inflow == "observed" else np.zeros_like(drawn, dtype=bool)
+    assert np.array_equal(batch.stale[:, 0].numpy(), expected_stale)
+
+
+def test_covers_is_the_nearest_distance_test_in_its_fast_form():
+    from winflow_ros.flownets.adaptation import FAMILIAR_RATIO
+
+    rng = np.random.default_rng(0)
+    stored = StoredInputs(rng.normal(size=(2048, 11)) * np.linspace(0.1, 10.0, 11))
+    queries = rng.normal(size=(512, 11)) * np.linspace(0.1, 10.0, 11) * 1.4
+    exact = stored.nearest(queries)[0] <= FAMILIAR_RATIO
+    assert 0.5 < exact.mean() < 1.0 and np.array_equal(stored.covers(queries), exact)
+
+
+def test_familiar_stale_inflow_keeps_gs_parents_where_data_since_the_change_lies_near_the_child_state():
+    """adapt_stale_inflow familiar: the newest 30 transitions (child states 71-100, one apart) cover a stale step's
+    child state within FAMILIAR_RATIO (2) of their own spacing; farther stale steps keep their flag (observed only)."""
+    from winflow_ros.flownets.flow_update import COVERING_STATES, _uncovered_stale
+
+    buffer = filled_buffer(100)  # transition i: obs i, next_obs i + 1
+    plan = BatchPlan(30, 0.0, 1.0, "familiar", 0.005, 10, 10)
+    flow_update = FlowUpdate(FlowNetwork(3, 1, 8, 1), 1e-3, buffer, np.random.default_rng(0), torch.Generator(), "ieee")
+    batch = flow_update._sample(WINFlowNetsConfig(flow_batch_size=500), plan, 1, 0, 10)
+    assert buffer.newest_spread(30, 4)[0][:, 0].tolist() == [99, 89, 80, 70]   # evenly spaced, newest first
+    gated = _uncovered_stale(batch, StoredInputs(buffer.newest_spread(30, COVERING_STATES)[2]))
+    drawn, stale = batch.obs[:, 0, 0].numpy(), gated.stale[:, 0].numpy()
+    assert np.array_equal(batch.stale[:, 0].numpy(), drawn < 70)
+    assert stale[drawn <= 66].all() and not stale[drawn >= 69].any()
+    before = flat_weights(flow_update.flow)
+    assert flow_update.train(2, WINFlowNetsConfig(flow_batch_size=64), plan, RetrievalNetwork(3, 1, 8, 1)) > 0
+    assert not torch.equal(before, flat_weights(flow_update.flow))
+
+
 def group_norms(groups: list[list[torch.nn.Parameter]]) -> list[float]:
     return [float(torch.sqrt(sum((parameter.detach() ** 2).sum() for parameter in group))) for group in groups]
 
@@ -109,7 +152,7 @@ def test_weight_projection_keeps_each_layer_norms_input_layer_at_its_initial_nor
     assert [len(group) for group in groups] == [3, 2]   # the split first layer, then the hidden Linear
     initial = group_norms(groups)
     update = FlowUpdate(flow, config.flow_lr, buffer, np.random.default_rng(0), torch.Generator().manual_seed(0), "ieee")
-    plan = BatchPlan(0, 0.0, 0.0, False, 0.005, 10, 10)
+    plan = BatchPlan(0, 0.0, 0.0, "both", 0.005, 10, 10)
     retrieval = RetrievalNetwork(3, 1, 8, 1)
     state, action = torch.randn(64, 3), torch.rand(64, 1) * 2 - 1
     update.train(20, config.replace(flow_weight_projection=False), plan, retrieval)   # the norms drift
@@ -136,7 +179,7 @@ def test_the_greedy_average_is_the_mean_of_fs_iterates_then_an_exponential_one_a
     flow = FlowNetwork(3, 1, 8, 2)
     update = FlowUpdate(flow, config.flow_lr, buffer, np.random.default_rng(0), torch.Generator().manual_seed(0), "ieee",
                         average_rate=rate)
-    plan = BatchPlan(0, 0.0, 0.0, False, 0.005, 10, 10)
+    plan = BatchPlan(0, 0.0, 0.0, "both", 0.005, 10, 10)
     retrieval = RetrievalNetwork(3, 1, 8, 1)
     iterates, expected = [], None
     for n in range(1, 9):

@@ -30,13 +30,15 @@ Reaction (the `reaction` switch on): for `adapt_steps` env steps after a detecti
 buffer keeps the older ones: what still holds, such as the target geometry and unaffected joints,
 keeps being replayed), F takes `adapt_flow_updates_per_episode` updates per episode and G
 `adapt_retrieval_updates` (a short G warm-up on the new arm), F's outflow copy follows at
-`adapt_target_rate`, training actions are drawn at `adapt_sampling_temperature`, and with `adapt_replace_stale_edges`
-a step from before the change has G's retrieved parents (of the new arm) as its inflow instead of
-its observed, stale edge. From the detection until the next one, G's batches draw
-`adapt_retrieval_recent_fraction` of their transitions from those since the change, so G follows
-the arm as it is (and the detector's baseline with it). Only part of them: F's batches keep drawing
-child states from the whole buffer and take their parents from G, and a G fitted to the newest
-transitions alone has no data at the older ones (with 1.0 the flows collapsed under reduced ROM).
+`adapt_target_rate` and training actions are drawn at `adapt_sampling_temperature`. From the
+detection until the next one, G's batches draw `adapt_retrieval_recent_fraction` of their
+transitions from those since the change, so G follows the arm as it is (and the detector's baseline
+with it). Only part of them: F's batches keep drawing child states from the whole buffer and take
+their parents from G, and a G fitted to the newest transitions alone has no data at the older ones
+(with 1.0 the flows collapsed under reduced ROM). Over the same span `adapt_stale_inflow` says which
+parent edges a step from before the change has in F's inflow: both, its observed (old-arm) edge
+only, G's parents (of the arm since the change) only, or both only where data since the change lies
+near its child state (`StoredInputs.covers`; G has data there) and its observed edge elsewhere.
 What each part does is measured in docs/learning.md ("Adapting to faults").
 """
 from __future__ import annotations
@@ -62,7 +64,7 @@ class BatchPlan:
     recent_window: int      # transitions since the change point (0: uniform batches only)
     recent_fraction: float  # share of each F batch drawn from that window
     retrieval_recent_fraction: float  # share of each G batch drawn from it
-    replace_stale_edges: bool  # steps older than the window: G's parents, not the observed edge, in F's inflow
+    stale_inflow: str  # F's inflow at steps older than the window (config.STALE_INFLOWS; "both": as before the change)
     target_update_rate: float
     retrieval_updates: int
     flow_updates: int
@@ -97,25 +99,46 @@ class Neighbourhood:
         return torch.from_numpy(self.novelty <= FAMILIAR_RATIO)
 
 
-def nearest(reference_input: np.ndarray, episode_input: np.ndarray, count: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """(each episode input's distance to its nearest reference input, in units of the reference's own median
-    nearest-neighbour spacing: about 1 for an input drawn from the same distribution; the indices (n, count)
-    of its count nearest reference inputs).
+class StoredInputs:
+    """Reference inputs, standardised by their own spread (so joint velocities do not outweigh angles), and
+    their median nearest-neighbour spacing: the scale at which an input counts as near them. Built once
+    for many queries."""
 
-    Inputs are G's (s', a) rows; every dimension is standardised by the reference's spread first, so
-    joint velocities do not outweigh angles.
-    """
-    reference = torch.from_numpy(np.ascontiguousarray(reference_input, dtype=np.float64))
-    episode = torch.from_numpy(np.ascontiguousarray(episode_input, dtype=np.float64))
-    centre, spread = reference.mean(dim=0), reference.std(dim=0).clamp_min(1e-6)
-    reference, episode = (reference - centre) / spread, (episode - centre) / spread
-    probes = torch.from_numpy(np.unique(np.linspace(0, len(reference) - 1, min(SPACING_PROBES, len(reference)))
-                                        .round().astype(np.int64)))
-    to_rest = torch.cdist(reference[probes], reference)
-    to_rest[torch.arange(len(probes)), probes] = float("inf")  # a probe is not its own neighbour
-    spacing = float(to_rest.min(dim=1).values.median().clamp_min(1e-9))
-    distance, index = torch.cdist(episode, reference).topk(min(count, len(reference)), dim=1, largest=False)
-    return (distance[:, 0] / spacing).numpy(), index.numpy()
+    def __init__(self, reference_input: np.ndarray) -> None:
+        reference = torch.from_numpy(np.ascontiguousarray(reference_input, dtype=np.float64))
+        self.centre, self.spread = reference.mean(dim=0), reference.std(dim=0).clamp_min(1e-6)
+        self.reference = (reference - self.centre) / self.spread
+        probes = torch.from_numpy(np.unique(np.linspace(0, len(reference) - 1, min(SPACING_PROBES, len(reference)))
+                                            .round().astype(np.int64)))
+        to_rest = torch.cdist(self.reference[probes], self.reference)
+        to_rest[torch.arange(len(probes)), probes] = float("inf")  # a probe is not its own neighbour
+        self.spacing = float(to_rest.min(dim=1).values.median().clamp_min(1e-9))
+        self._reference32: torch.Tensor | None = None  # covers()'s copies, made at its first call
+        self._reference_norms: torch.Tensor | None = None
+
+    def nearest(self, inputs: np.ndarray, count: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """(each input's distance to its nearest reference input, in spacings: about 1 for an input drawn from
+        the same distribution; the indices (n, count) of its count nearest reference inputs)."""
+        query = (torch.from_numpy(np.ascontiguousarray(inputs, dtype=np.float64)) - self.centre) / self.spread
+        distance, index = torch.cdist(query, self.reference).topk(min(count, len(self.reference)), dim=1, largest=False)
+        return (distance[:, 0] / self.spacing).numpy(), index.numpy()
+
+    def covers(self, inputs: np.ndarray) -> np.ndarray:
+        """(n,) bool: within FAMILIAR_RATIO spacings of the nearest reference input (where a network trained
+        on the reference has data). Asked at every F update, so in float32 from one matrix product
+        (|q - r|^2 = |q|^2 + |r|^2 - 2 q.r), several times faster than cdist."""
+        if self._reference32 is None:
+            self._reference32 = self.reference.float()
+            self._reference_norms = self._reference32.pow(2).sum(dim=1)
+        query = ((torch.from_numpy(np.ascontiguousarray(inputs, dtype=np.float64)) - self.centre) / self.spread).float()
+        squared = query.pow(2).sum(dim=1, keepdim=True) + self._reference_norms - 2.0 * query @ self._reference32.T
+        distance = squared.min(dim=1).values.clamp_min(0.0).sqrt()
+        return (distance / self.spacing <= FAMILIAR_RATIO).numpy()
+
+
+def nearest(reference_input: np.ndarray, episode_input: np.ndarray, count: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """StoredInputs(reference_input).nearest(episode_input, count): for G's (s', a) rows of an episode."""
+    return StoredInputs(reference_input).nearest(episode_input, count)
 
 
 def neighbourhood(stored: tuple[np.ndarray, np.ndarray, np.ndarray], action: np.ndarray,
@@ -327,16 +350,18 @@ class FaultMonitor:
     def plan(self, config: Any, env_steps: int, buffer_size: int) -> BatchPlan:
         """The sampling and update settings for the updates at env_steps."""
         if not config.reaction or self.reacting_from is None:
-            return BatchPlan(0, 0.0, 0.0, False, config.target_update_rate, config.retrieval_updates_per_episode,
+            return BatchPlan(0, 0.0, 0.0, "both", config.target_update_rate, config.retrieval_updates_per_episode,
                              config.flow_updates_per_episode)
         window = min(max(env_steps - self.reacting_from, 1), buffer_size)
         if not self.reacting(env_steps):
             # After the reaction G stays the model of the arm as it is now: its batches keep their share
-            # of transitions since the change (else its error on fresh episodes rises again, a false change).
-            return BatchPlan(window, 0.0, config.adapt_retrieval_recent_fraction, False, config.target_update_rate,
-                             config.retrieval_updates_per_episode, config.flow_updates_per_episode)
+            # of transitions since the change (else its error on fresh episodes rises again, a false change),
+            # and so F's older steps keep the inflow chosen for a G that follows the arm.
+            return BatchPlan(window, 0.0, config.adapt_retrieval_recent_fraction, config.adapt_stale_inflow,
+                             config.target_update_rate, config.retrieval_updates_per_episode,
+                             config.flow_updates_per_episode)
         return BatchPlan(window, config.adapt_recent_fraction, config.adapt_retrieval_recent_fraction,
-                         config.adapt_replace_stale_edges, config.adapt_target_rate, config.adapt_retrieval_updates,
+                         config.adapt_stale_inflow, config.adapt_target_rate, config.adapt_retrieval_updates,
                          config.adapt_flow_updates_per_episode)
 
     # ------------------------------------------------------------ checkpoints

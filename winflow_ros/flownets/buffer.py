@@ -153,6 +153,15 @@ class EpisodeReplayBuffer:
         index = (self._next - exclude_newest - 1 - position) % self.capacity
         return self.obs[index], self.action[index], self.next_obs[index]
 
+    def newest_spread(self, window: int, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(obs, action, next_obs) of up to count transitions evenly spaced over the newest `window` (no random
+        draws); newest first."""
+        if not 1 <= window <= self._filled or count < 1:
+            raise ValueError(f"cannot take {count} of the newest {window} transitions of a buffer holding {self._filled}")
+        position = np.unique(np.linspace(0, window - 1, min(count, window)).round().astype(np.int64))
+        index = (self._next - 1 - position) % self.capacity
+        return self.obs[index], self.action[index], self.next_obs[index]
+
     def sample_transitions(
         self, count: int, rng: np.random.Generator, recent: int = 0, recent_count: int = 0
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

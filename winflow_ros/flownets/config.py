@@ -30,8 +30,8 @@ RUNTIME_FIELDS = frozenset({
     "outflow_actions", "outflow_sampling", "outflow_local_actions", "outflow_local_width", "outflow_refine_actions", "flow_nstep",
     "flow_recency", "flow_recency_min",
     "flow_target_entropy", "flow_beta_lr", "candidate_actions", "greedy_refine_actions",
-    "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_target_rate", "adapt_retrieval_updates",
-    "adapt_retrieval_recent_fraction", "adapt_replace_stale_edges", "adapt_sampling_temperature",
+    "detector_min_ratio", "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_target_rate", "adapt_retrieval_updates",
+    "adapt_retrieval_recent_fraction", "adapt_stale_inflow", "adapt_sampling_temperature",
     "adapt_flow_updates_per_episode",
 })
 
@@ -40,6 +40,7 @@ FLOW_BATCHES = ("transitions", "episodes")
 INFLOW_EDGES = ("retrieved", "observed", "per_edge")
 OUTFLOW_SAMPLINGS = ("uniform", "stratified")
 DETECTOR_SIGNALS = ("episode", "familiar", "local", "local_all", "local_sa")
+STALE_INFLOWS = ("both", "observed", "retrieved", "familiar")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,7 +231,7 @@ class WINFlowNetsConfig:
         help="episode: G's error on the fresh episode; familiar: on its transitions where G has data; local: that against G's error on their stored neighbours; local_all: the same on every transition; local_sa: local with the neighbours found by the arm's input (s, a)")
     detector_min_share: float = _field(0.3, _Rule(float, 0.0, 1.0), section=_FAULTS,
         help="familiar, local, local_sa: episodes with a smaller share of familiar transitions are not tested")
-    detector_min_ratio: float = _field(4.0, _Rule(float, 0.0, None), section=_FAULTS,
+    detector_min_ratio: float = _field(8.0, _Rule(float, 0.0, None), section=_FAULTS,
         help="local, local_all, local_sa: a rise none of whose episodes since the change point reaches this ratio is not a change (the test re-arms)")
     reaction: bool = _field(True, _Rule(bool), section=_FAULTS,
         help="react to a detection (false: detect only)")
@@ -244,8 +245,8 @@ class WINFlowNetsConfig:
         help="G updates per episode while reacting (a short G warm-up on the new arm)")
     adapt_retrieval_recent_fraction: float = _field(0.5, _Rule(float, 0.0, 1.0), section=_FAULTS,
         help="share of each G batch drawn from the transitions since the change (1: only those, and F's older edges get parents from a G with no data there)")
-    adapt_replace_stale_edges: bool = _field(False, _Rule(bool), section=_FAULTS, probe=True,
-        help="steps from before the change: G's retrieved parents instead of the observed edge")
+    adapt_stale_inflow: str = _field("both", _Rule(str, choices=STALE_INFLOWS), section=_FAULTS, probe=True,
+        help="from a detection on, F's inflow at steps from before the change: both (the observed edge and G's parents), observed (the observed edge only: G follows the arm since the change), retrieved (G's parents only), familiar (both where the step's child state lies near data since the change, else observed)")
     adapt_sampling_temperature: float = _field(1.0, _Rule(float, 1.0, 100.0), section=_FAULTS, probe=True,
         help="training actions drawn from softmax(beta F / this) while reacting (1: as always)")
     adapt_flow_updates_per_episode: int = _int(50, 0, 10_000, section=_FAULTS,
@@ -297,6 +298,7 @@ class WINFlowNetsConfig:
         """A config from a mapping of field values; unknown keys are refused (a typo must not be ignored)."""
         if not isinstance(values, Mapping):
             raise ValueError(f"config must be a mapping of field names to values, got {type(values).__name__}")
+        values = _renamed(values)
         known = {field.name for field in dataclasses.fields(cls)}
         unknown = sorted(str(key) for key in values if key not in known)
         if unknown:
@@ -323,6 +325,15 @@ class WINFlowNetsConfig:
     def replace(self, **changes: Any) -> WINFlowNetsConfig:
         """A validated copy with some fields changed (unknown names refused)."""
         return self.from_dict({**self.to_dict(), **changes})
+
+
+def _renamed(values: Mapping[str, Any]) -> dict[str, Any]:
+    """values with a field of an earlier name under its present one: checkpoints and run records written
+    before the rename hold adapt_replace_stale_edges (a bool: G's parents only at stale steps, or both edges)."""
+    values = dict(values)
+    if isinstance(values.get("adapt_replace_stale_edges"), bool) and "adapt_stale_inflow" not in values:
+        values["adapt_stale_inflow"] = "retrieved" if values.pop("adapt_replace_stale_edges") else "both"
+    return values
 
 
 def _yaml_value(value: Any) -> str:

@@ -2,16 +2,19 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 from typing import Any
 
 import numpy as np
 import torch
 
-from winflow_ros.flownets.adaptation import BatchPlan
+from winflow_ros.flownets.adaptation import BatchPlan, StoredInputs
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.losses import FLOW_LOSSES
 from winflow_ros.flownets.losses.batch import FlowBatch
 from winflow_ros.flownets.networks import FlowEnsemble, FlowNetwork, RetrievalNetwork, matmul_precision
+
+COVERING_STATES = 2048  # child states since the change, evenly spaced, that stand for the data G has there
 
 
 def emphasised_window(filled: int, eta: float, smallest: int, update: int, updates: int) -> int:
@@ -26,6 +29,13 @@ def _move_towards(copy_of_flow: torch.nn.Module, flow: torch.nn.Module, weight: 
     """Every weight of a copy of F moves by `weight` towards F's (the Polyak copy, the greedy average)."""
     for copied, online in zip(copy_of_flow.parameters(), flow.parameters()):
         copied.lerp_(online, weight)
+
+
+def _uncovered_stale(batch: FlowBatch, covering: StoredInputs) -> FlowBatch:
+    """The batch with `stale` kept only at steps whose child state lies away from the covering states."""
+    states = batch.next_obs.reshape(-1, batch.next_obs.shape[-1]).numpy()
+    near = torch.from_numpy(covering.covers(states)).reshape(batch.stale.shape)
+    return dataclasses.replace(batch, stale=batch.stale & ~near)
 
 
 def _norm(group: list[torch.nn.Parameter]) -> float:
@@ -56,7 +66,7 @@ class FlowUpdate:
     def _sample(self, config: Any, plan: BatchPlan, outflow_steps: int, update: int, updates: int) -> FlowBatch:
         if config.flow_batch == "episodes":
             batch = self.buffer.sample_episodes(config.flow_batch_episodes, self._replay_rng)
-        elif plan.recent_window and (plan.recent_fraction or plan.replace_stale_edges):
+        elif plan.recent_window and (plan.recent_fraction or plan.stale_inflow != "both"):
             recent_count = round(plan.recent_fraction * config.flow_batch_size)
             batch = self.buffer.sample_steps(
                 config.flow_batch_size, self._replay_rng, plan.recent_window, recent_count, outflow_steps,
@@ -77,13 +87,19 @@ class FlowUpdate:
         flow_loss = FLOW_LOSSES[config.flow_reward]
         polyak, rate = flow_loss.soft, plan.target_update_rate
         outflow_steps = flow_loss.outflow_steps(config)
-        drop_stale_observed = bool(plan.recent_window and plan.replace_stale_edges)
+        stale_inflow = plan.stale_inflow if plan.recent_window else "both"
+        # familiar: a stale step keeps G's parents where G's data since the change lies near its child state
+        # (the arm's states that still occur), and has its observed edge only elsewhere.
+        covering = (StoredInputs(self.buffer.newest_spread(plan.recent_window, COVERING_STATES)[2])
+                    if stale_inflow == "familiar" else None)
         total = 0.0
         with matmul_precision(self._precision):
             for update in range(updates):
                 batch = self._sample(config, plan, outflow_steps, update, updates)
+                if covering is not None:
+                    batch = _uncovered_stale(batch, covering)
                 loss = flow_loss.loss(self.flow, self.target_flow, retrieval, batch,
-                                      config, drop_stale_observed, self._loss_rng)
+                                      config, "observed" if covering is not None else stale_inflow, self._loss_rng)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()

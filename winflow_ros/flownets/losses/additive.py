@@ -80,7 +80,7 @@ class AdditiveFlowLoss(FlowLoss):
 
     def loss(
         self, flow: FlowNetwork, target_flow: FlowNetwork, retrieval: RetrievalNetwork, batch: FlowBatch,
-        config: Any, drop_stale_observed: bool, generator: torch.Generator,
+        config: Any, stale_inflow: str, generator: torch.Generator,
     ) -> torch.Tensor:
         reward = self.reward(batch.reward, batch.distance, batch.terminal, config.reward_temperature,
                              config.sparse_reward_min)

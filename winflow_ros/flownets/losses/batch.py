@@ -71,7 +71,8 @@ class FlowLoss:
 
     def loss(
         self, flow: FlowNetwork, target_flow: FlowNetwork, retrieval: RetrievalNetwork, batch: FlowBatch,
-        config: Any, drop_stale_observed: bool, generator: torch.Generator,
+        config: Any, stale_inflow: str, generator: torch.Generator,
     ) -> torch.Tensor:
-        """The loss of one batch; gradients reach F only (drop_stale_observed: the reaction's adapt_replace_stale_edges)."""
+        """The loss of one batch; gradients reach F only (stale_inflow: the parent edges of the batch's stale
+        steps, config.STALE_INFLOWS; the reaction's adapt_stale_inflow)."""
         raise NotImplementedError

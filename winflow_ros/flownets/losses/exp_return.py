@@ -112,7 +112,7 @@ class SoftFlowSettings:
     inflow_edges: str = "retrieved"
     local_actions: int = 0  # outflow_local_actions
     local_width: float = 0.2  # outflow_local_width
-    drop_stale_observed: bool = False  # the reaction's adapt_replace_stale_edges: G's parents only for stale steps
+    stale_inflow: str = "both"  # the reaction's adapt_stale_inflow: the parent edges of a batch's stale steps
     refine_actions: int = 0  # outflow_refine_actions: child actions near the best child found
     stratified_children: bool = False  # outflow_sampling == "stratified"
 
@@ -208,12 +208,14 @@ def _inflow_loss(edge_values: torch.Tensor, outflow: torch.Tensor, batch: FlowBa
     beta = settings.beta
     if settings.inflow_edges == "per_edge":
         return masked_trajectory_mean(((edge_values - outflow.unsqueeze(-1)) ** 2).mean(-1), batch.mask)
-    if settings.drop_stale_observed and batch.stale is not None:
-        # A transition from before a change of the arm is a parent edge of the old dynamics; G, trained on
-        # the new arm, retrieves parents of the new one: for those steps the inflow holds G's edges only.
-        stale = batch.stale.unsqueeze(-1) & (torch.arange(edge_values.shape[-1]) == 0)
-        scaled = torch.where(stale, torch.full_like(edge_values, -math.inf), beta * edge_values)
-        counts = edge_values.shape[-1] - batch.stale.to(edge_values.dtype)
+    if settings.stale_inflow != "both" and batch.stale is not None:
+        # A transition from before a change of the arm is a parent edge of the old dynamics, and G, which
+        # follows the arm since the change, retrieves parents of the new one at a state it may have no
+        # data near: "retrieved" keeps G's edges only at those steps, "observed" the observed edge only.
+        observed = torch.arange(edge_values.shape[-1]) == 0
+        dropped = batch.stale.unsqueeze(-1) & (observed if settings.stale_inflow == "retrieved" else ~observed)
+        scaled = torch.where(dropped, torch.full_like(edge_values, -math.inf), beta * edge_values)
+        counts = edge_values.shape[-1] - dropped.sum(dim=-1).to(edge_values.dtype)
         return trajectory_loss((torch.logsumexp(scaled, dim=-1) - torch.log(counts)) / beta, outflow, batch.mask)
     inflow = log_mean_exp(beta * edge_values) / beta
     return trajectory_loss(inflow, outflow, batch.mask)
@@ -232,9 +234,9 @@ class ExpReturnLoss(FlowLoss):
 
     def loss(
         self, flow: FlowNetwork, target_flow: FlowNetwork, retrieval: RetrievalNetwork, batch: FlowBatch,
-        config: Any, drop_stale_observed: bool, generator: torch.Generator,
+        config: Any, stale_inflow: str, generator: torch.Generator,
     ) -> torch.Tensor:
         settings = SoftFlowSettings.from_config(config)
-        if drop_stale_observed:
-            settings = dataclasses.replace(settings, drop_stale_observed=True)
+        if stale_inflow != "both":
+            settings = dataclasses.replace(settings, stale_inflow=stale_inflow)
         return soft_flow_matching_loss(flow, target_flow, retrieval, batch, settings, generator)
