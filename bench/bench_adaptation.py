@@ -177,6 +177,10 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--cache", default="/tmp/winflow_adaptation_cache", help="folder of the normal-phase agents")
     parser.add_argument("--out", default=None, help="write every curve and detection as JSON")
+    parser.add_argument("--final-at", type=int, default=None,
+                        help="read every run only up to this many env steps after its switch (fresh runs: from their "
+                             "start): its final is the mean of the 3 evaluations there, later detections are left out "
+                             "and the sampled final is not known (nan)")
     parser.add_argument("--from-json", nargs="+", default=None,
                         help="print the tables of saved --out files instead of running (several: their runs merged, "
                              "the normal phases counted once per seed)")
@@ -195,9 +199,23 @@ def main() -> None:
         normals, runs = merge_saved([json.loads(Path(path).read_text()) for path in args.from_json])
     else:
         normals, runs = run_all(args, base, configs)
+    if args.final_at is not None:
+        runs = [up_to(run, args.final_at) for run in runs]
     print(f"false alarms in the normal phases: {sum(n['false_alarms'] for n in normals)} over "
           f"{len(normals) * args.normal_steps} env steps")
     print_tables(runs, base, configs, zero_torque, args)
+
+
+def up_to(run: dict[str, Any], steps: int) -> dict[str, Any]:
+    """A run as it stood `steps` env steps after its switch (a longer run read at a shorter probe's length)."""
+    if run["curve"][-1][0] < steps:
+        raise SystemExit(f"{run['name']} {run['fault']} seed {run['seed']} ends {run['curve'][-1][0]} steps after its "
+                         f"switch, before --final-at {steps}")
+    cut = {**run, "curve": [point for point in run["curve"] if point[0] <= steps]}
+    if "detections" in run:
+        cut["detections"] = [d for d in run["detections"] if d["after_switch"] <= steps]
+        cut["sampled_final"] = float("nan")
+    return cut
 
 
 def merge_saved(saved: list[dict[str, Any]]) -> tuple[list, list]:

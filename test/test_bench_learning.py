@@ -141,6 +141,19 @@ def test_adaptation_probe_merges_saved_files_counting_each_normal_phase_once():
     assert next(r for r in runs if (r["name"], r["seed"]) == ("default", 0))["curve"] == [[0, -6.0]]
 
 
+def test_adaptation_probe_reads_a_longer_run_at_a_shorter_length():
+    up_to = _bench_module("bench_adaptation").up_to
+    run = {"name": "default", "fault": "reduced_rom", "seed": 0, "sampled_final": -4.0,
+           "curve": [[step, -step / 1000] for step in range(0, 5001, 1000)],
+           "detections": [{"kind": "change", "after_switch": 300}, {"kind": "change", "after_switch": 4200}]}
+    cut = up_to(run, 3000)
+    assert cut["curve"][-1] == [3000, -3.0] and len(cut["curve"]) == 4
+    assert [d["after_switch"] for d in cut["detections"]] == [300] and cut["sampled_final"] != cut["sampled_final"]
+    assert run["curve"][-1] == [5000, -5.0]   # the run itself is left as it was
+    with pytest.raises(SystemExit, match="before --final-at 6000"):
+        up_to(run, 6000)
+
+
 def test_coverage_keeps_old_states_inside_the_reduced_range_and_drops_those_far_beyond_it():
     """bench_coverage on Reacher-like child states (cos q, sin q, target, velocities, fingertip - target, 0), both
     angles uniform over the circle: the states inside the range are covered by a spread of themselves, hardly
