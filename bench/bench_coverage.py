@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_fault_signal import REDUCED_RANGE, narrowed_angle  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent  # noqa: E402
 from winflow_ros.flownets.adaptation import StoredInputs  # noqa: E402
+from winflow_ros.flownets.buffer import evenly_spaced  # noqa: E402
 from winflow_ros.flownets.flow_update import COVERING_STATES  # noqa: E402
 
 ANGLE_BINS = (0.0, 1.0, 1.4, 1.5, 1.6, 1.8, 2.2, 3.2)  # rad of |angle|; the reduced range ends at 1.5
@@ -36,7 +37,7 @@ def coverage_by_angle(next_obs: np.ndarray, covering: int) -> tuple[float, list[
     by the states inside the range)."""
     angle = np.abs(narrowed_angle(next_obs))
     inside = angle < REDUCED_RANGE.joint_range[1]
-    reference = next_obs[inside][np.unique(np.linspace(0, inside.sum() - 1, covering).round().astype(np.int64))]
+    reference = next_obs[inside][evenly_spaced(int(inside.sum()), covering)]
     stored = StoredInputs(reference)
     rows = []
     for low, high in zip(ANGLE_BINS, ANGLE_BINS[1:]):

@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from winflow_ros.flownets.buffer import EpisodeReplayBuffer
+from winflow_ros.flownets.buffer import EpisodeReplayBuffer, evenly_spaced
 from winflow_ros.flownets.detector import ChangeDetector, Detection, DetectorSettings
 from winflow_ros.flownets.losses.retrieval import retrieval_loss
 from winflow_ros.flownets.networks import RetrievalNetwork, matmul_precision
@@ -108,13 +108,12 @@ class StoredInputs:
         reference = torch.from_numpy(np.ascontiguousarray(reference_input, dtype=np.float64))
         self.centre, self.spread = reference.mean(dim=0), reference.std(dim=0).clamp_min(1e-6)
         self.reference = (reference - self.centre) / self.spread
-        probes = torch.from_numpy(np.unique(np.linspace(0, len(reference) - 1, min(SPACING_PROBES, len(reference)))
-                                            .round().astype(np.int64)))
+        probes = torch.from_numpy(evenly_spaced(len(reference), SPACING_PROBES))
         to_rest = torch.cdist(self.reference[probes], self.reference)
         to_rest[torch.arange(len(probes)), probes] = float("inf")  # a probe is not its own neighbour
         self.spacing = float(to_rest.min(dim=1).values.median().clamp_min(1e-9))
-        self._reference32: torch.Tensor | None = None  # covers()'s copies, made at its first call
-        self._reference_norms: torch.Tensor | None = None
+        self._reference32 = self.reference.float()  # covers()'s float32 form and its squared norms
+        self._reference_norms = self._reference32.pow(2).sum(dim=1)
 
     def nearest(self, inputs: np.ndarray, count: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """(each input's distance to its nearest reference input, in spacings: about 1 for an input drawn from
@@ -127,9 +126,6 @@ class StoredInputs:
         """(n,) bool: within FAMILIAR_RATIO spacings of the nearest reference input (where a network trained
         on the reference has data). Asked at every F update, so in float32 from one matrix product
         (|q - r|^2 = |q|^2 + |r|^2 - 2 q.r), several times faster than cdist."""
-        if self._reference32 is None:
-            self._reference32 = self.reference.float()
-            self._reference_norms = self._reference32.pow(2).sum(dim=1)
         query = ((torch.from_numpy(np.ascontiguousarray(inputs, dtype=np.float64)) - self.centre) / self.spread).float()
         squared = query.pow(2).sum(dim=1, keepdim=True) + self._reference_norms - 2.0 * query @ self._reference32.T
         distance = squared.min(dim=1).values.clamp_min(0.0).sqrt()

@@ -40,6 +40,11 @@ class TrajectoryBatch:
     bootstrap_terminal: np.ndarray | None = None  # (B, L) bool: s_{t+1+m} is the episode's last state
 
 
+
+def evenly_spaced(length: int, count: int) -> np.ndarray:
+    """Up to count positions in [0, length), evenly spaced with both ends in, none twice (no random draws)."""
+    return np.unique(np.linspace(0, length - 1, min(count, length)).round().astype(np.int64))
+
 class EpisodeReplayBuffer:
     """Transitions (s, a, r, s', distance, episode_end) in preallocated arrays plus the episodes they form."""
 
@@ -149,17 +154,18 @@ class EpisodeReplayBuffer:
         older = self._filled - exclude_newest
         if exclude_newest < 0 or older < 1 or count < 1:
             raise ValueError(f"no transitions older than the newest {exclude_newest} of {self._filled} to take {count} of")
-        position = np.unique(np.linspace(0, older - 1, min(count, older)).round().astype(np.int64))
-        index = (self._next - exclude_newest - 1 - position) % self.capacity
-        return self.obs[index], self.action[index], self.next_obs[index]
+        return self._by_age(exclude_newest + evenly_spaced(older, count))
 
     def newest_spread(self, window: int, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(obs, action, next_obs) of up to count transitions evenly spaced over the newest `window` (no random
         draws); newest first."""
         if not 1 <= window <= self._filled or count < 1:
             raise ValueError(f"cannot take {count} of the newest {window} transitions of a buffer holding {self._filled}")
-        position = np.unique(np.linspace(0, window - 1, min(count, window)).round().astype(np.int64))
-        index = (self._next - 1 - position) % self.capacity
+        return self._by_age(evenly_spaced(window, count))
+
+    def _by_age(self, age: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(obs, action, next_obs) of the transitions of these ages (0: the newest)."""
+        index = (self._next - 1 - age) % self.capacity
         return self.obs[index], self.action[index], self.next_obs[index]
 
     def sample_transitions(
