@@ -174,6 +174,9 @@ def main() -> None:
     parser.add_argument("--fresh", action="store_true", help="also the default WINFlowNets from scratch under each fault")
     parser.add_argument("--sac-transfer", action="store_true",
                         help="also SB3 SAC trained on the intact arm for --normal-steps, then under each fault")
+    parser.add_argument("--references-only", action="store_true",
+                        help="only the reference runs asked for (--sac, --fresh, --sac-transfer): no flow normal phase "
+                             "and no --config run (merge with a probe's --out by --from-json)")
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--cache", default="/tmp/winflow_adaptation_cache", help="folder of the normal-phase agents")
     parser.add_argument("--out", default=None, help="write every curve and detection as JSON")
@@ -185,6 +188,8 @@ def main() -> None:
                         help="print the tables of saved --out files instead of running (several: their runs merged, "
                              "the normal phases counted once per seed)")
     args = parser.parse_args()
+    if args.references_only and not (args.sac or args.fresh or args.sac_transfer):
+        parser.error("--references-only needs --sac, --fresh or --sac-transfer")
     torch.set_num_threads(1)
     base = default_config().to_dict()  # read once: a config file edited during the run changes nothing
     configs = [(name, config.to_dict()) for name, config in map(parse_config, args.config or ["default:"])]
@@ -232,7 +237,8 @@ def run_all(args: argparse.Namespace, base: dict[str, Any], configs: list[tuple[
     sac_seeds = args.seeds if args.sac_seeds is None else args.sac_seeds
     sac_normals = ([pool.apply_async(sac_normal_phase, ((seed, args.normal_steps, args.cache),)) for seed in sac_seeds]
                    if args.sac_transfer else [])
-    normals = pool.map(normal_phase, [(base, seed, args.normal_steps, args.cache) for seed in args.seeds], chunksize=1)
+    normals = ([] if args.references_only else
+               pool.map(normal_phase, [(base, seed, args.normal_steps, args.cache) for seed in args.seeds], chunksize=1))
     jobs = [(name, changes, normal["seed"], fault, normal["path"], args.fault_steps, args.repair_steps, args.eval_every)
             for normal in normals for fault in args.faults for name, changes in configs]
     fresh_jobs = [(seed, fault, args.fault_steps, args.eval_every) for seed in args.seeds for fault in args.faults]

@@ -154,6 +154,22 @@ def test_adaptation_probe_reads_a_longer_run_at_a_shorter_length():
         up_to(run, 6000)
 
 
+def test_adaptation_probe_runs_the_references_alone_when_asked(tmp_path):
+    """--references-only: the fresh learners under the fault, no normal phase trained (the cache stays empty)."""
+    script = [sys.executable, str(REPO / "bench" / "bench_adaptation.py"), "--references-only", "--seeds", "0",
+              "--faults", "actuator_damage", "--cache", str(tmp_path / "cache")]
+    refused = subprocess.run(script, env=dict(os.environ), capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and "--references-only needs --sac, --fresh or --sac-transfer" in refused.stderr
+    result = subprocess.run(script + ["--fresh", "--fault-steps", "200", "--eval-every", "100", "--out",
+                                      str(tmp_path / "refs.json")], env=dict(os.environ),
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    saved = json.loads((tmp_path / "refs.json").read_text())
+    assert saved["normals"] == [] and [(run["name"], len(run["curve"])) for run in saved["runs"]] == [
+        ("fresh WINFlowNets", 2)]
+    assert "fresh WINFlowNets" in result.stdout and not (tmp_path / "cache").exists()
+
+
 def test_coverage_keeps_old_states_inside_the_reduced_range_and_drops_those_far_beyond_it():
     """bench_coverage on Reacher-like child states (cos q, sin q, target, velocities, fingertip - target, 0), both
     angles uniform over the circle: the states inside the range are covered by a spread of themselves, hardly

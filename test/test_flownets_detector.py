@@ -126,6 +126,7 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
     class Config:
         reaction, target_update_rate, retrieval_updates_per_episode = True, 0.005, 10
         adapt_recent_fraction, adapt_target_rate, adapt_retrieval_updates = 0.5, 0.02, 40
+        adapt_recent_fraction_after = 0.25
         adapt_retrieval_recent_fraction, adapt_stale_inflow = 1.0, "observed"
         flow_updates_per_episode, adapt_flow_updates_per_episode = 50, 100
 
@@ -134,10 +135,10 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
     assert (during.recent_fraction, during.target_update_rate, during.retrieval_updates) == (0.5, 0.02, 40)
     assert (during.retrieval_recent_fraction, during.stale_inflow, during.flow_updates) == (1.0, "observed", 100)
     after = monitor.plan(Config, records[1]["env_step"] + 2_000, buffer_size=10_000)
-    # After the reaction G keeps its share of transitions since the change, at the usual update count, and F's
-    # older steps their inflow.
+    # After the reaction G keeps its share of transitions since the change, at the usual update count, F its
+    # lasting share, and F's older steps their inflow.
     assert (after.recent_window, after.recent_fraction, after.retrieval_recent_fraction) == (
-        records[1]["env_step"] + 2_000 - records[1]["change_step"], 0.0, 1.0)
+        records[1]["env_step"] + 2_000 - records[1]["change_step"], 0.25, 1.0)
     assert (after.target_update_rate, after.retrieval_updates, after.stale_inflow, after.flow_updates) == (
         0.005, 10, "observed", 50)
     Config.reaction = False

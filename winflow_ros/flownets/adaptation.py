@@ -33,7 +33,8 @@ keeps being replayed), F takes `adapt_flow_updates_per_episode` updates per epis
 `adapt_target_rate` and training actions are drawn at `adapt_sampling_temperature`. From the
 detection until the next one, G's batches draw `adapt_retrieval_recent_fraction` of their
 transitions from those since the change, so G follows the arm as it is (and the detector's baseline
-with it). Only part of them: F's batches keep drawing child states from the whole buffer and take
+with it), and once the reaction ends F's batches draw `adapt_recent_fraction_after` of theirs from
+them (0 by default: uniform). Only part of G's: F's batches keep drawing child states from the whole buffer and take
 their parents from G, and a G fitted to the newest transitions alone has no data at the older ones
 (with 1.0 the flows collapsed under reduced ROM). Over the same span `adapt_stale_inflow` says which
 parent edges a step from before the change has in F's inflow: both, its observed (old-arm) edge
@@ -353,7 +354,8 @@ class FaultMonitor:
             # After the reaction G stays the model of the arm as it is now: its batches keep their share
             # of transitions since the change (else its error on fresh episodes rises again, a false change),
             # and so F's older steps keep the inflow chosen for a G that follows the arm.
-            return BatchPlan(window, 0.0, config.adapt_retrieval_recent_fraction, config.adapt_stale_inflow,
+            return BatchPlan(window, config.adapt_recent_fraction_after, config.adapt_retrieval_recent_fraction,
+                             config.adapt_stale_inflow,
                              config.target_update_rate, config.retrieval_updates_per_episode,
                              config.flow_updates_per_episode)
         return BatchPlan(window, config.adapt_recent_fraction, config.adapt_retrieval_recent_fraction,
