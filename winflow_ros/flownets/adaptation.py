@@ -34,7 +34,7 @@ keeps being replayed), F takes `adapt_flow_updates_per_episode` updates per epis
 detection until the next one, G's batches draw `adapt_retrieval_recent_fraction` of their
 transitions from those since the change, so G follows the arm as it is (and the detector's baseline
 with it), and once the reaction ends F's batches draw `adapt_recent_fraction_after` of theirs from
-them (0 by default: uniform). Only part of G's: F's batches keep drawing child states from the whole buffer and take
+them (0.5 by default; 0: uniform, which left F fitting a mixture of the two arms). Only part of G's: F's batches keep drawing child states from the whole buffer and take
 their parents from G, and a G fitted to the newest transitions alone has no data at the older ones
 (with 1.0 the flows collapsed under reduced ROM). Over the same span `adapt_stale_inflow` says which
 parent edges a step from before the change has in F's inflow: both, its observed (old-arm) edge
