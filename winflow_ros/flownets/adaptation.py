@@ -34,9 +34,10 @@ keeps being replayed), F takes `adapt_flow_updates_per_episode` updates per epis
 detection until the next one, G's batches draw `adapt_retrieval_recent_fraction` of their
 transitions from those since the change, so G follows the arm as it is (and the detector's baseline
 with it), and once the reaction ends F's batches draw `adapt_recent_fraction_after` of theirs from
-them (0.5 by default; 0: uniform, which left F fitting a mixture of the two arms). Only part of G's: F's batches keep drawing child states from the whole buffer and take
-their parents from G, and a G fitted to the newest transitions alone has no data at the older ones
-(with 1.0 the flows collapsed under reduced ROM). Over the same span `adapt_stale_inflow` says which
+them (0.5 by default; 0: uniform, which left F fitting a mixture of the two arms). Only part of
+G's: F's batches keep drawing child states from the whole buffer and take their parents from G,
+and a G fitted to the newest transitions alone has no data at the older ones (with 1.0 the flows
+collapsed under reduced ROM). Over the same span `adapt_stale_inflow` says which
 parent edges a step from before the change has in F's inflow: both, its observed (old-arm) edge
 only, G's parents (of the arm since the change) only, or both only where data since the change lies
 near its child state (`StoredInputs.covers`; G has data there) and its observed edge elsewhere.
@@ -353,7 +354,8 @@ class FaultMonitor:
         if not self.reacting(env_steps):
             # After the reaction G stays the model of the arm as it is now: its batches keep their share
             # of transitions since the change (else its error on fresh episodes rises again, a false change),
-            # and so F's older steps keep the inflow chosen for a G that follows the arm.
+            # and so F's older steps keep the inflow chosen for a G that follows the arm; F's batches keep their
+            # lasting share of them (uniform batches over a mostly old-arm buffer fit a mixture of the two arms).
             return BatchPlan(window, config.adapt_recent_fraction_after, config.adapt_retrieval_recent_fraction,
                              config.adapt_stale_inflow,
                              config.target_update_rate, config.retrieval_updates_per_episode,
