@@ -289,8 +289,12 @@ def print_tables(runs: list[dict[str, Any]], base: dict[str, Any], configs: list
                           for run in mine]
                 reverts = [next((d["after_repair"] for d in run["detections"] if d["after_repair"] > 0), None) for run in mine]
                 extra = [max(0, sum(1 for d in run["detections"] if d["after_switch"] <= run["repair_step"]) - 1) for run in mine]
+                # the share of transitions the first detection found changed (None: run stored before it was measured)
+                changed = [next((round(d["changed_share"], 2) if "changed_share" in d else None
+                                 for d in run["detections"] if d["after_switch"] <= run["repair_step"]), None)
+                           for run in mine]
                 line += (f" | sampled {statistics.fmean(run['sampled_final'] for run in mine):6.2f} | detected after "
-                         f"{delays} | extra detections {extra}")
+                         f"{delays} (changed {changed}) | extra detections {extra}")
                 if args.repair_steps:
                     line += f" | repair detected after {reverts}"
                 line += f" | {changes[name]}"

@@ -71,6 +71,7 @@ reaction: false               # react to a detection (false: detect only)
 adapt_steps: 5000               # env steps of reaction after a detection (0: none)
 adapt_recent_fraction: 0.5      # share of each F and G batch drawn from the transitions since the change
 adapt_recent_fraction_after: 0.0  # share of each F batch drawn from the transitions since the change after the reaction, until the next detection (0: uniform)
+adapt_share_follows_change: false  # scale adapt_recent_fraction_after by the share of the arm's transitions the change made G's model miss, measured at the detection (all under actuator damage, the steps at the new stop under reduced ROM)
 adapt_target_rate: 0.005        # Polyak rate of F's outflow copy while reacting
 adapt_retrieval_updates: 50     # G updates per episode while reacting (a short G warm-up on the new arm)
 adapt_retrieval_recent_fraction: 1.0  # share of each G batch drawn from the transitions since the change

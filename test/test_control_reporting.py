@@ -1,5 +1,8 @@
 """Reporter and the record builders alone: what goes out per episode and in which order, progress lines,
 the phase, the diagnostics values (a real tiny agent and SimLink, recording ports, no DDS)."""
+import dataclasses
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -51,7 +54,8 @@ def test_the_episode_record_holds_the_agents_counters_and_the_episodes_own_field
 def test_the_adaptation_record_reacts_until_the_monitors_end_or_not_at_all(agent):
     record = adaptation_record(agent, DETECTION, sim_time=12.5)
     assert (record.kind, record.env_step, record.change_step, record.sim_time) == ("change", 500, 450, 12.5)
-    assert record.reacting_until == agent.monitor.reacting_until
+    assert record.reacting_until == agent.monitor.reacting_until and math.isnan(record.changed_share)
+    assert adaptation_record(agent, {**DETECTION, "changed_share": 0.3}, None).changed_share == 0.3
     agent_without_reaction = WINFlowNetsAgent(TINY.replace(reaction=False), task.OBSERVATION_SIZE, task.ACTION_SIZE)
     assert adaptation_record(agent_without_reaction, DETECTION, None).reacting_until == 500
 
@@ -65,6 +69,8 @@ def test_a_report_publishes_the_adaptation_then_the_phase_then_the_episode_recor
     assert ports.warnings("fault monitor: change of the arm detected at env step 500 (began near 450; "
                           "signal 0.05, baseline 0.002); reacting until env step 5500")
     assert ports.training_returns == [ports.records[0]["return"]]
+    reporter.report(outcome(agent, adaptation=dataclasses.replace(adaptation, changed_share=0.42)))
+    assert ports.warnings("signal 0.05, baseline 0.002; 42% of its transitions changed); reacting until")
 
 
 def test_evaluation_and_act_only_returns_stay_off_the_training_return_topic(agent):

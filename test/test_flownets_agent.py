@@ -380,6 +380,8 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
     (detection,) = agent.detections
     assert detection["kind"] == "change" and detection["env_step"] - 5_000 <= 1_000
     assert 4_500 <= detection["change_step"] <= detection["env_step"]
+    # Damage weakens every actuator: most transitions since the change no longer match what G knew of the arm.
+    assert detection["changed_share"] == agent.monitor.changed and detection["changed_share"] > 0.5
     plan = agent.monitor.plan(agent.config, agent.env_steps, agent.flow_buffer.size)
     assert plan.recent_window == agent.env_steps - detection["change_step"]
     assert (plan.target_update_rate, plan.retrieval_updates) == (0.05, 20)
@@ -393,7 +395,7 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
     assert loaded.detections == agent.detections
     assert loaded.monitor.signals == agent.monitor.signals and len(agent.monitor.signals) >= 40
     assert loaded.monitor.state_dict()["change"] == agent.monitor.state_dict()["change"]
-    assert loaded.monitor.reference is not None
+    assert loaded.monitor.reference is not None and loaded.monitor.changed == agent.monitor.changed
 
 
 def test_auto_precision_is_bf16_only_where_the_cpu_has_native_bf16(tmp_path):

@@ -70,6 +70,7 @@ BAD_VALUES = {
     "adapt_steps": [-1, 0.5],
     "adapt_recent_fraction": [-0.1, 1.5],
     "adapt_recent_fraction_after": [-0.1, 1.5],
+    "adapt_share_follows_change": ["yes", 1, None],
     "adapt_target_rate": [0, 1.5],
     "adapt_retrieval_updates": [-1, 2.0],
     "adapt_retrieval_recent_fraction": [-0.5, 2.0],

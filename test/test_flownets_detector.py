@@ -9,7 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from winflow_ros.flownets.adaptation import FAMILIAR_RATIO, NEIGHBOURS, FaultMonitor, Neighbourhood, nearest
+from winflow_ros.flownets.adaptation import (
+    CHANGED_RATIO, FAMILIAR_RATIO, NEIGHBOURS, FaultMonitor, Neighbourhood, changed_ratios, changed_share, nearest,
+)
+from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.detector import ChangeDetector, DetectorSettings, replay_changes
 from winflow_ros.flownets.networks import RetrievalNetwork
 
@@ -126,7 +129,7 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
     class Config:
         reaction, target_update_rate, retrieval_updates_per_episode = True, 0.005, 10
         adapt_recent_fraction, adapt_target_rate, adapt_retrieval_updates = 0.5, 0.02, 40
-        adapt_recent_fraction_after = 0.25
+        adapt_recent_fraction_after, adapt_share_follows_change = 0.25, False
         adapt_retrieval_recent_fraction, adapt_stale_inflow = 1.0, "observed"
         flow_updates_per_episode, adapt_flow_updates_per_episode = 50, 100
 
@@ -141,6 +144,10 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
         records[1]["env_step"] + 2_000 - records[1]["change_step"], 0.25, 1.0)
     assert (after.target_update_rate, after.retrieval_updates, after.stale_inflow, after.flow_updates) == (
         0.005, 10, "observed", 50)
+    # With adapt_share_follows_change the lasting share is scaled by how much of the arm the change altered.
+    monitor.changed, Config.adapt_share_follows_change = 0.4, True
+    assert monitor.plan(Config, records[1]["env_step"] + 2_000, buffer_size=10_000).recent_fraction == 0.25 * 0.4
+    assert monitor.plan(Config, records[1]["env_step"] + 100, buffer_size=10_000).recent_fraction == 0.5
     Config.reaction = False
     assert monitor.plan(Config, records[1]["env_step"] + 100, buffer_size=10_000).recent_window == 0
 
@@ -317,3 +324,39 @@ def test_the_monitor_takes_the_ratio_floor_from_the_config_for_the_ratio_signals
     assert found["local", 0.0] and 4_000 < found["local", 0.0][0] <= 4_500
     assert found["local", 1e6] == []
     assert found["episode", 1e6] and 4_000 < found["episode", 1e6][0] <= 4_500
+
+
+def _stored_arm(retrieval: RetrievalNetwork, rng: np.random.Generator, older: int, newest: int,
+                changed: int) -> EpisodeReplayBuffer:
+    """A buffer of transitions G fits (noise 0.05), whose newest `newest` hold `changed` that lead elsewhere:
+    their parent s is drawn as every other parent (the arm's input stays familiar), but from another child."""
+    buffer = EpisodeReplayBuffer(older + newest, 10, 2)
+    for count, moved in ((older, 0), (newest, changed)):
+        next_obs = rng.standard_normal((count, 10)).astype(np.float32)
+        action = rng.uniform(-1, 1, (count, 2)).astype(np.float32)
+        led_from = next_obs.copy()
+        led_from[rng.permutation(count)[:moved]] = rng.standard_normal((moved, 10))
+        with torch.no_grad():
+            obs = retrieval(torch.from_numpy(led_from), torch.from_numpy(action)).numpy()
+        obs += 0.05 * rng.standard_normal(obs.shape).astype(np.float32)
+        for index in range(count):
+            buffer.add(obs[index], action[index], 0.0, next_obs[index], 0.0, episode_end=False)
+            if index % 50 == 49:
+                buffer.close_episode()
+    return buffer
+
+
+def test_changed_share_is_the_share_of_newest_transitions_that_no_longer_do_what_the_arm_did():
+    torch.manual_seed(0)
+    retrieval = RetrievalNetwork(10, 2, 16, 2)
+    shares = {}
+    for changed in (0, 150, 500):
+        buffer = _stored_arm(retrieval, np.random.default_rng(changed), 10_000, 500, changed)
+        fresh, older = changed_ratios(retrieval, buffer, 500)
+        assert len(older) > 900 and 0.5 < np.median(older) < 2.0  # held-out older transitions: about 1
+        shares[changed] = changed_share(fresh, older, CHANGED_RATIO)
+    assert shares[0] < 0.05 and 0.2 < shares[150] < 0.4 and shares[500] > 0.9
+    # Too little older data to compare with: not measured.
+    assert changed_ratios(retrieval, _stored_arm(retrieval, np.random.default_rng(1), 1_000, 500, 0), 500) is None
+    # Nothing familiar to measure: counted as all changed (the share the config asks for, unscaled).
+    assert changed_share(np.array([]), np.ones(10), CHANGED_RATIO) == 1.0

@@ -195,7 +195,8 @@ class AdaptationRecord:
     kind "change": G's error on fresh episodes rose (a fault); "revert": the error of G's copy from
     before the last change fell back (a repair). env_step is the agent's env steps at the detection,
     change_step Page's estimate of where the change began; reacting_until the env step the reaction
-    ends at (env_step when the reaction is off).
+    ends at (env_step when the reaction is off); changed_share the share of the arm's transitions since the
+    change that no longer do what G knew of the arm (nan: not measured, as in records written before it).
     """
 
     kind: str
@@ -205,6 +206,7 @@ class AdaptationRecord:
     baseline: float  # the detector's baseline level of its signal before the change
     statistic: float  # the CUSUM statistic, in spreads
     reacting_until: int
+    changed_share: float = math.nan
     sim_time: float | None = None
     wall_time: float = field(default_factory=time.time)
 
@@ -222,7 +224,8 @@ class AdaptationRecord:
             kind=values["kind"], env_step=steps, change_step=_int(values.get("change_step"), steps),
             signal=_finite_or_nan(values.get("signal")), baseline=_finite_or_nan(values.get("baseline")),
             statistic=_finite_or_nan(values.get("statistic")),
-            reacting_until=_int(values.get("reacting_until"), steps), sim_time=_finite(values.get("sim_time")),
+            reacting_until=_int(values.get("reacting_until"), steps),
+            changed_share=_finite_or_nan(values.get("changed_share")), sim_time=_finite(values.get("sim_time")),
             wall_time=_finite_or_nan(values.get("wall_time")),
         )
 

@@ -73,6 +73,7 @@ class Detection:
     time: float
     sim_time: float | None = None
     position: float = 0.0
+    changed_share: float | None = None  # of the arm's transitions since the change (None: not measured)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ Reporter.report runs on the training thread in realtime mode, on the executor th
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -41,6 +42,7 @@ def adaptation_record(agent: WINFlowNetsAgent, detection: dict[str, Any], sim_ti
         kind=detection["kind"], env_step=detection["env_step"], change_step=detection["change_step"],
         signal=detection["signal"], baseline=detection["baseline"], statistic=detection["statistic"],
         reacting_until=agent.monitor.reacting_until if agent.config.reaction else detection["env_step"],
+        changed_share=detection.get("changed_share", math.nan),
         sim_time=sim_time)
 
 
@@ -96,9 +98,11 @@ class Reporter:
         self._ports.publish_adaptation(record)
         reaction = (f"reacting until env step {record.reacting_until}" if record.reacting_until > record.env_step
                     else "reaction off")
+        changed = (f"; {record.changed_share:.0%} of its transitions changed" if math.isfinite(record.changed_share)
+                   else "")
         self._ports.log("warning", f"fault monitor: {record.kind} of the arm detected at env step {record.env_step} "
                         f"(began near {record.change_step}; signal {record.signal:.4g}, baseline "
-                        f"{record.baseline:.4g}); {reaction}")
+                        f"{record.baseline:.4g}{changed}); {reaction}")
 
     def _log_progress(self, record: EpisodeRecord) -> None:
         if record.evaluation:  # rare and the figure users look for: always logged

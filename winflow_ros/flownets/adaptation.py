@@ -41,6 +41,16 @@ collapsed under reduced ROM). Over the same span `adapt_stale_inflow` says which
 parent edges a step from before the change has in F's inflow: both, its observed (old-arm) edge
 only, G's parents (of the arm since the change) only, or both only where data since the change lies
 near its child state (`StoredInputs.covers`; G has data there) and its observed edge elsewhere.
+
+How much of the older data a change made wrong (`changed_share`, measured at each detection, before G
+trains on the episode, so G is still the model of the arm before the change): the share of the
+transitions since the change whose G error exceeds CHANGED_RATIO times G's error on the older
+transitions with the same (s, a), beyond the share of held-out older transitions that do. About 0.9
+under actuator damage (every actuator is weaker), 0.1-0.3 under reduced ROM (only the steps that
+reach the new stop), 0.01-0.02 on an unchanged arm. With `adapt_share_follows_change` F's lasting
+share is adapt_recent_fraction_after times it: a change that left most of the older data right
+keeps F replaying it.
+
 What each part does is measured in docs/learning.md ("Adapting to faults").
 """
 from __future__ import annotations
@@ -245,6 +255,46 @@ def _ratio(fresh: torch.Tensor, stored: torch.Tensor) -> float:
     return (float(fresh.sum()) + _ERROR_FLOOR) / (float(stored.sum()) + _ERROR_FLOOR)
 
 
+CHANGED_PROBES = 1024  # older transitions held out of the reference: G's per-transition ratios where nothing changed
+CHANGED_RATIO = 4.0    # a transition whose ratio exceeds this no longer does what the arm did there
+CHANGED_WINDOW = 2048  # at most this many of the newest transitions are measured
+
+
+def transition_ratios(retrieval: RetrievalNetwork, stored: tuple[np.ndarray, np.ndarray, np.ndarray],
+                      obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """G's error on each transition over its mean error on the stored neighbours of the same (s, a), for the
+    transitions familiar by (s, a) (local_sa per transition: about 1 where the arm still does what it did)."""
+    hood = arm_input_neighbourhood(stored, obs, action)
+    with torch.no_grad():
+        fresh = transition_errors(retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs))
+        ratio = (fresh + _ERROR_FLOOR) / (neighbour_errors(retrieval, hood) + _ERROR_FLOOR)
+    return ratio[hood.familiar].numpy()
+
+
+def changed_ratios(retrieval: RetrievalNetwork, buffer: EpisodeReplayBuffer,
+                   window: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(the per-transition ratios of the newest `window` transitions, those of older transitions held out of the
+    same reference) against the data older than the window; None with too little older data."""
+    if window < 1 or buffer.size - window < REFERENCE_SIZE // 4:
+        return None
+    older = buffer.spread_transitions(window, REFERENCE_SIZE + CHANGED_PROBES)
+    held_out = np.zeros(len(older[0]), dtype=bool)
+    held_out[evenly_spaced(len(held_out), CHANGED_PROBES)] = True
+    stored = tuple(part[~held_out] for part in older)
+    return (transition_ratios(retrieval, stored, *buffer.last_transitions(window)),
+            transition_ratios(retrieval, stored, *(part[held_out] for part in older)))
+
+
+def changed_share(fresh_ratios: np.ndarray, older_ratios: np.ndarray, cut: float) -> float:
+    """The share of fresh transitions whose ratio exceeds cut beyond the share of older ones that do (where
+    the arm did not change), as a share of those that could: about 0 on an unchanged arm, 1 where nothing G
+    knew of the arm still holds."""
+    if len(fresh_ratios) == 0 or len(older_ratios) == 0:
+        return 1.0
+    fresh, older = float(np.mean(fresh_ratios > cut)), float(np.mean(older_ratios > cut))
+    return float(np.clip((fresh - older) / max(1.0 - older, 1e-9), 0.0, 1.0))
+
+
 def detector_settings(config: Any) -> DetectorSettings:
     """The CUSUM's constants from a WINFlowNetsConfig."""
     return DetectorSettings(threshold=config.detector_threshold, drift=config.detector_drift,
@@ -269,6 +319,9 @@ class FaultMonitor:
         self.signals: list[SignalRecord] = []
         self.reacting_from: int | None = None  # change point of the detection being reacted to
         self.reacting_until = 0                # env step the reaction ends at
+        # share of the arm's transitions the last change made G's model miss (changed_share): how much of the
+        # older data it made wrong, 1 where not measured
+        self.changed = 1.0
 
     def test_episode(self, retrieval: RetrievalNetwork, buffer: EpisodeReplayBuffer, episode_length: int,
                      env_step: int, config: Any, precision: str) -> dict[str, Any] | None:
@@ -276,12 +329,19 @@ class FaultMonitor:
         obs, action, next_obs = buffer.last_transitions(episode_length)
         hood, arm_hood = newest_episode_neighbourhoods(buffer, episode_length) or (None, None)
         with matmul_precision(precision):
-            return self.observe_episode(
+            record = self.observe_episode(
                 retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs),
                 env_step, config.adapt_steps if config.reaction else 0, hood, arm_hood,
                 signal=config.detector_signal, min_share=config.detector_min_share,
                 min_level=config.detector_min_ratio if config.detector_signal in RATIO_SIGNALS else 0.0,
             )
+            if record is not None:
+                # G has not trained on this episode yet: it is still the model of the arm before the change.
+                window = min(max(env_step - record["change_step"], episode_length), CHANGED_WINDOW, buffer.size)
+                ratios = changed_ratios(retrieval, buffer, window)
+                self.changed = 1.0 if ratios is None else changed_share(*ratios, CHANGED_RATIO)
+                record["changed_share"] = self.changed
+        return record
 
     def observe_episode(
         self, retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
@@ -356,7 +416,8 @@ class FaultMonitor:
             # of transitions since the change (else its error on fresh episodes rises again, a false change),
             # and so F's older steps keep the inflow chosen for a G that follows the arm; F's batches keep their
             # lasting share of them (uniform batches over a mostly old-arm buffer fit a mixture of the two arms).
-            return BatchPlan(window, config.adapt_recent_fraction_after, config.adapt_retrieval_recent_fraction,
+            lasting = config.adapt_recent_fraction_after * (self.changed if config.adapt_share_follows_change else 1.0)
+            return BatchPlan(window, lasting, config.adapt_retrieval_recent_fraction,
                              config.adapt_stale_inflow,
                              config.target_update_rate, config.retrieval_updates_per_episode,
                              config.flow_updates_per_episode)
@@ -374,6 +435,7 @@ class FaultMonitor:
             "signals": [list(pair) for pair in self.signals],
             "reacting_from": -1 if self.reacting_from is None else self.reacting_from,
             "reacting_until": self.reacting_until,
+            "changed": self.changed,
         }
 
     def load_state_dict(self, state: dict[str, Any], retrieval: RetrievalNetwork) -> None:
@@ -393,3 +455,4 @@ class FaultMonitor:
         start = int(state["reacting_from"])
         self.reacting_from = None if start < 0 else start
         self.reacting_until = int(state["reacting_until"])
+        self.changed = float(state.get("changed", 1.0))  # not kept before adapt_share_follows_change

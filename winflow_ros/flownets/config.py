@@ -30,7 +30,7 @@ RUNTIME_FIELDS = frozenset({
     "outflow_actions", "outflow_sampling", "outflow_local_actions", "outflow_local_width", "outflow_refine_actions", "flow_nstep",
     "flow_recency", "flow_recency_min",
     "flow_target_entropy", "flow_beta_lr", "candidate_actions", "greedy_refine_actions",
-    "detector_min_ratio", "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_recent_fraction_after", "adapt_target_rate", "adapt_retrieval_updates",
+    "detector_min_ratio", "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_recent_fraction_after", "adapt_share_follows_change", "adapt_target_rate", "adapt_retrieval_updates",
     "adapt_retrieval_recent_fraction", "adapt_stale_inflow", "adapt_sampling_temperature",
     "adapt_flow_updates_per_episode",
 })
@@ -241,6 +241,8 @@ class WINFlowNetsConfig:
         help="share of each F and G batch drawn from the transitions since the change")
     adapt_recent_fraction_after: float = _field(0.5, _Rule(float, 0.0, 1.0), section=_FAULTS,
         help="share of each F batch drawn from the transitions since the change after the reaction, until the next detection (0: uniform)")
+    adapt_share_follows_change: bool = _field(False, _Rule(bool), section=_FAULTS, probe=True,
+        help="scale adapt_recent_fraction_after by the share of the arm's transitions the change made G's model miss, measured at the detection (all under actuator damage, the steps at the new stop under reduced ROM)")
     adapt_target_rate: float = _positive(0.005, 1.0, section=_FAULTS,
         help="Polyak rate of F's outflow copy while reacting")
     adapt_retrieval_updates: int = _int(50, 0, 10_000, section=_FAULTS,
