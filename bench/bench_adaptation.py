@@ -9,7 +9,9 @@ Each seed trains the default config (config/winflownets.yaml) on the intact arm 
 training that agent under each fault for --fault-steps, evaluated on the benchmark's 10 evaluation
 episodes under the fault every --eval-every steps, and with --repair-steps the fault is then set back
 to none. Printed: final return (mean of the last 3 evaluations), the detections with their delay from
-the switch (and from the repair), false alarms of the normal phase, paired differences against the
+the switch (and from the repair) with the share of transitions the first one found changed, the mean of
+every evaluation after the switch and the mean change from one evaluation to the next (its swing), false
+alarms of the normal phase, paired differences against the
 first config with a 95 % bootstrap CI, and zero torque and a fresh SB3 SAC (--sac) under each fault
 on the same evaluation episodes. docs/learning.md ("Adapting to faults") has the commands and figures.
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
 import statistics
 import sys
@@ -280,6 +283,11 @@ def print_tables(runs: list[dict[str, Any]], base: dict[str, Any], configs: list
             line = f"  {name:20s} final {statistics.fmean(finals):7.2f} +- {statistics.pstdev(finals):.2f}"
             if not name.startswith("fresh"):  # a fresh learner has no switch: its curve starts at its first evaluation
                 line += f" | at the switch {statistics.fmean(run['curve'][0][1] for run in mine):6.2f}"
+                # every evaluation after the switch, and how far one moves from the next: level and stability
+                after = [[mean for _, mean in run["curve"][1:]] for run in mine]
+                swings = [statistics.fmean(abs(b - a) for a, b in zip(c, c[1:])) for c in after if len(c) > 1]
+                line += (f" | phase mean {statistics.fmean(statistics.fmean(c) for c in after if c):6.2f}, swing "
+                         f"{statistics.fmean(swings) if swings else math.nan:.2f}")
             if threshold is not None:
                 recovered = [metrics.steps_to_recover([step for step, _ in run["curve"]], [m for _, m in run["curve"]],
                                                       threshold, window=2) for run in mine]
