@@ -7,7 +7,7 @@ Each saved WINFlowNets agent trained on the intact arm (a bench_adaptation norma
 checkpoint) holds its replay buffer. Its child states with the narrowed joint inside the reduced
 range stand for the data a G fitted to the arm since a reduced-ROM switch would have (--covering of
 them, evenly spaced: flow_update.COVERING_STATES); every stored child state is then tested against
-them as F's stale steps are (adaptation.StoredInputs.covers: within FAMILIAR_RATIO spacings of the
+them as F's stale steps are (neighbours.StoredInputs.covers: within FAMILIAR_RATIO spacings of the
 nearest), and the share covered is printed by the narrowed joint's |angle|. Under actuator damage the
 states stay the same, so the share inside the range is what such a test keeps there.
 docs/learning.md ("Which edges the stale steps keep") has the figures.
@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_fault_signal import REDUCED_RANGE, narrowed_angle  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent  # noqa: E402
-from winflow_ros.flownets.adaptation import StoredInputs  # noqa: E402
+from winflow_ros.flownets.neighbours import StoredInputs  # noqa: E402
 from winflow_ros.flownets.buffer import evenly_spaced  # noqa: E402
 from winflow_ros.flownets.flow_update import COVERING_STATES  # noqa: E402
 

@@ -7,7 +7,7 @@ Each saved WINFlowNets agent (a benchmark checkpoint, e.g. RESULTS/checkpoints/R
 holds its replay buffer) plays --episodes fresh episodes with its training actions (sampled from F,
 no training, nothing stored) on the intact arm and under each fault, from the same reset seeds. For
 every transition it takes G's squared parent error and its novelty against the agent's buffer
-(adaptation.neighbourhood: familiar within FAMILIAR_RATIO), and for the episode the local ratio the
+(neighbours.neighbourhood: familiar within FAMILIAR_RATIO), and for the episode the local ratio the
 monitor computes (adaptation.episode_signals), and the same by the arm's input (s, a) (local_sa). Each candidate per-episode statistic is then
 summarised in log space, as the change test sees it: the intact episodes' median and robust spread
 (1.4826 x MAD), each fault's median shift in spreads, and the CUSUM's mean increment per fault
@@ -35,15 +35,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from winflow_ros.env.gym_env import make_env  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent  # noqa: E402
-from winflow_ros.flownets.adaptation import (  # noqa: E402
-    FAMILIAR_RATIO, REFERENCE_SIZE, arm_input_neighbourhood, episode_signals, neighbour_errors, neighbourhood,
+from winflow_ros.flownets.adaptation import episode_signals  # noqa: E402
+from winflow_ros.flownets.neighbours import (  # noqa: E402
+    ERROR_FLOOR, FAMILIAR_RATIO, REFERENCE_SIZE, arm_input_neighbourhood, neighbour_errors, neighbourhood,
     transition_errors)
 from winflow_ros.flownets.detector import DetectorSettings  # noqa: E402
 from sim_bridge.faults import FaultSpec  # noqa: E402
 
 FAULTS = ("none", "actuator_damage", "reduced_rom")
 _LOG_FLOOR = 1e-9
-_ERROR_FLOOR = 1e-6  # adaptation._ERROR_FLOOR
 LIMIT_MARGIN = 0.05  # rad: a child state this close to the reduced range's limit is "at the limit"
 HIGH_RATIO = 20.0    # a transition with a local ratio above this counts as one where G's model broke
 REDUCED_RANGE = FaultSpec()  # the catalogue's reduced range (joint1, [-1.5, 1.5])
@@ -72,7 +72,7 @@ class PlayedEpisode:
     parent_spread: np.ndarray  # the spread of the neighbours' parents (mean over state dimensions of their variance)
     local_ratio: float | None
     narrowed_angle: np.ndarray  # the angle of the reduced range's joint in each child state (rad)
-    arm_novelty: np.ndarray     # the same novelty by the arm's input (s, a) (adaptation.arm_input_neighbourhood)
+    arm_novelty: np.ndarray     # the same novelty by the arm's input (s, a) (neighbours.arm_input_neighbourhood)
     arm_neighbour_errors: np.ndarray  # the mean error of the neighbours by (s, a)
     local_sa_ratio: float | None
 
@@ -107,7 +107,7 @@ def _top_mean(errors: np.ndarray, share: float = 0.2) -> float:
 
 
 def _log_ratios(fresh: np.ndarray, stored: np.ndarray) -> np.ndarray:
-    return np.log((fresh + _ERROR_FLOOR) / (stored + _ERROR_FLOOR))
+    return np.log((fresh + ERROR_FLOOR) / (stored + ERROR_FLOOR))
 
 
 # Each gives an episode's value from its PlayedEpisode (None: not tested, too few familiar transitions).
@@ -127,7 +127,7 @@ STATISTICS: dict[str, Callable[[PlayedEpisode], float | None]] = {
     "local mean of clipped log ratios": _local(lambda fresh, stored: float(np.exp(np.clip(
         _log_ratios(fresh, stored), -3, 3).mean()))),
     "local share of ratios above 10": _local(lambda fresh, stored: float(
-        (np.sum(fresh > 10 * (stored + _ERROR_FLOOR)) + 1) / (len(fresh) + 1))),
+        (np.sum(fresh > 10 * (stored + ERROR_FLOOR)) + 1) / (len(fresh) + 1))),
     # The local ratio over the transitions within a wider radius of G's data (every transition: inf): a joint
     # held at a new limit puts the arm in states a little outside what G has seen, where the fault shows.
     **{f"local ratio, novelty <= {radius:g}": (lambda episode, radius=radius: _within_ratio(episode, radius))
@@ -148,7 +148,7 @@ def _within_ratio(episode: PlayedEpisode, radius: float, spread_aware: bool = Fa
     expected = episode.neighbour_errors[within]
     if spread_aware:
         expected = np.maximum(expected, episode.parent_spread[within])
-    return float((episode.errors[within].sum() + _ERROR_FLOOR) / (expected.sum() + _ERROR_FLOOR))
+    return float((episode.errors[within].sum() + ERROR_FLOOR) / (expected.sum() + ERROR_FLOOR))
 
 
 def episode_transitions(agent: WINFlowNetsAgent, fault: str, episodes: int, seed: int) -> list[PlayedEpisode]:

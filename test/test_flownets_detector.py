@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from winflow_ros.flownets.adaptation import (
-    CHANGED_RATIO, FAMILIAR_RATIO, NEIGHBOURS, FaultMonitor, Neighbourhood, changed_ratios, changed_share, nearest,
+from winflow_ros.flownets.adaptation import FaultMonitor
+from winflow_ros.flownets.neighbours import (
+    CHANGED_RATIO, FAMILIAR_RATIO, NEIGHBOURS, Neighbourhood, changed_ratios, changed_share, nearest,
 )
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.detector import ChangeDetector, DetectorSettings, replay_changes

@@ -7,10 +7,11 @@ import pytest
 import torch
 
 from winflow_ros.flownets import FLOW_REWARDS, WINFlowNetsConfig
-from winflow_ros.flownets.adaptation import BatchPlan, FaultMonitor, StoredInputs, detector_settings
+from winflow_ros.flownets.adaptation import BatchPlan, FaultMonitor, detector_settings
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.flow_update import FlowUpdate, emphasised_window
 from winflow_ros.flownets.losses import FLOW_LOSSES
+from winflow_ros.flownets.neighbours import StoredInputs
 from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork
 from winflow_ros.flownets.phases import VARIANT_TABLE, PhaseSchedule
 from winflow_ros.flownets.retrieval_update import RetrievalUpdate
@@ -112,7 +113,7 @@ def test_after_the_reaction_f_draws_uniformly_and_marks_the_steps_before_the_cha
 
 
 def test_covers_is_the_nearest_distance_test_in_its_fast_form():
-    from winflow_ros.flownets.adaptation import FAMILIAR_RATIO
+    from winflow_ros.flownets.neighbours import FAMILIAR_RATIO
 
     rng = np.random.default_rng(0)
     stored = StoredInputs(rng.normal(size=(2048, 11)) * np.linspace(0.1, 10.0, 11))

@@ -10,7 +10,7 @@ after a change), which is not a change of the arm; the frozen copy does not lear
 falls only when the arm comes back.
 
 Where G has data: for each transition of the fresh episode the monitor finds the stored transitions
-nearest to it in G's input (s', a) (standardised; adaptation.neighbourhood). A transition within
+nearest to it in G's input (s', a) (standardised; neighbours.neighbourhood). A transition within
 FAMILIAR_RATIO of the stored data's own nearest-neighbour spacing is familiar; a policy moving into
 states G has never seen raises G's error there without any fault, so the tests can leave those out.
 The local signal compares, on the familiar transitions, G's error on the fresh ones with its error on
@@ -42,14 +42,9 @@ parent edges a step from before the change has in F's inflow: both, its observed
 only, G's parents (of the arm since the change) only, or both only where data since the change lies
 near its child state (`StoredInputs.covers`; G has data there) and its observed edge elsewhere.
 
-How much of the older data a change made wrong (`changed_share`, measured at each detection, before G
-trains on the episode, so G is still the model of the arm before the change): the share of the
-transitions since the change whose G error exceeds CHANGED_RATIO times G's error on the older
-transitions with the same (s, a), beyond the share of held-out older transitions that do. About 0.9
-under actuator damage (every actuator is weaker), 0.1-0.3 under reduced ROM (only the steps that
-reach the new stop), 0.01-0.02 on an unchanged arm. With `adapt_share_follows_change` F's lasting
-share is adapt_recent_fraction_after times it: a change that left most of the older data right
-keeps F replaying it.
+How much of the older data a change made wrong (`changed_share`, neighbours.changed_share) goes
+into each detection record; with `adapt_share_follows_change` F's lasting share is
+adapt_recent_fraction_after times it.
 
 What each part does is measured in docs/learning.md ("Adapting to faults").
 """
@@ -60,12 +55,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 
-from winflow_ros.flownets.buffer import EpisodeReplayBuffer, evenly_spaced
+from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.detector import ChangeDetector, Detection, DetectorSettings
 from winflow_ros.flownets.losses.retrieval import retrieval_loss
+from winflow_ros.flownets.neighbours import (
+    CHANGED_RATIO, CHANGED_WINDOW, ERROR_FLOOR, Neighbourhood, changed_ratios, changed_share, neighbour_errors,
+    newest_episode_neighbourhoods, transition_errors,
+)
 from winflow_ros.flownets.networks import RetrievalNetwork, matmul_precision
 
 
@@ -82,102 +80,14 @@ class BatchPlan:
     flow_updates: int
 
 
-REFERENCE_SIZE = 8192   # stored transitions, evenly spaced, that stand for G's training data
-SPACING_PROBES = 256    # of them, whose nearest neighbours among the rest give the data's own spacing
-FAMILIAR_RATIO = 2.0    # a transition is familiar within this many spacings of the nearest stored one
 # signals of the familiar transitions only, skipped below min_share: the EpisodeSignals field holding that share
 SHARE_TESTED = {"familiar": "familiar_share", "local": "familiar_share", "local_sa": "arm_familiar_share"}
 RATIO_SIGNALS = ("local", "local_all", "local_sa")  # about 1 on an unchanged arm, whatever G's accuracy: detector_min_ratio applies
-NEIGHBOURS = 4          # stored neighbours per fresh transition whose error G's error there is compared with
-_ERROR_FLOOR = 1e-6     # keeps the local ratio finite where G's error is zero
 
 
 # (env step, G's error, its error on the familiar transitions, their share, the local ratio on them and on all,
 # the share familiar by the arm's input (s, a) and the local ratio on those)
 SignalRecord = tuple[int, float, float | None, float | None, float | None, float | None, float | None, float | None]
-
-
-@dataclass(frozen=True)
-class Neighbourhood:
-    """Where a fresh episode lies in G's stored data: each transition's novelty and its nearest stored ones."""
-
-    novelty: np.ndarray                     # (n,) distance to the nearest stored input, in spacings
-    obs: torch.Tensor                       # (n, NEIGHBOURS, S) the neighbours' parents s
-    action: torch.Tensor                    # (n, NEIGHBOURS, A)
-    next_obs: torch.Tensor                  # (n, NEIGHBOURS, S)
-
-    @property
-    def familiar(self) -> torch.Tensor:
-        return torch.from_numpy(self.novelty <= FAMILIAR_RATIO)
-
-
-class StoredInputs:
-    """Reference inputs, standardised by their own spread (so joint velocities do not outweigh angles), and
-    their median nearest-neighbour spacing: the scale at which an input counts as near them. Built once
-    for many queries."""
-
-    def __init__(self, reference_input: np.ndarray) -> None:
-        reference = torch.from_numpy(np.ascontiguousarray(reference_input, dtype=np.float64))
-        self.centre, self.spread = reference.mean(dim=0), reference.std(dim=0).clamp_min(1e-6)
-        self.reference = (reference - self.centre) / self.spread
-        probes = torch.from_numpy(evenly_spaced(len(reference), SPACING_PROBES))
-        to_rest = torch.cdist(self.reference[probes], self.reference)
-        to_rest[torch.arange(len(probes)), probes] = float("inf")  # a probe is not its own neighbour
-        self.spacing = float(to_rest.min(dim=1).values.median().clamp_min(1e-9))
-        self._reference32 = self.reference.float()  # covers()'s float32 form and its squared norms
-        self._reference_norms = self._reference32.pow(2).sum(dim=1)
-
-    def nearest(self, inputs: np.ndarray, count: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """(each input's distance to its nearest reference input, in spacings: about 1 for an input drawn from
-        the same distribution; the indices (n, count) of its count nearest reference inputs)."""
-        query = (torch.from_numpy(np.ascontiguousarray(inputs, dtype=np.float64)) - self.centre) / self.spread
-        distance, index = torch.cdist(query, self.reference).topk(min(count, len(self.reference)), dim=1, largest=False)
-        return (distance[:, 0] / self.spacing).numpy(), index.numpy()
-
-    def covers(self, inputs: np.ndarray) -> np.ndarray:
-        """(n,) bool: within FAMILIAR_RATIO spacings of the nearest reference input (where a network trained
-        on the reference has data). Asked at every F update, so in float32 from one matrix product
-        (|q - r|^2 = |q|^2 + |r|^2 - 2 q.r), several times faster than cdist."""
-        query = ((torch.from_numpy(np.ascontiguousarray(inputs, dtype=np.float64)) - self.centre) / self.spread).float()
-        squared = query.pow(2).sum(dim=1, keepdim=True) + self._reference_norms - 2.0 * query @ self._reference32.T
-        distance = squared.min(dim=1).values.clamp_min(0.0).sqrt()
-        return (distance / self.spacing <= FAMILIAR_RATIO).numpy()
-
-
-def nearest(reference_input: np.ndarray, episode_input: np.ndarray, count: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """StoredInputs(reference_input).nearest(episode_input, count): for G's (s', a) rows of an episode."""
-    return StoredInputs(reference_input).nearest(episode_input, count)
-
-
-def neighbourhood(stored: tuple[np.ndarray, np.ndarray, np.ndarray], action: np.ndarray,
-                  next_obs: np.ndarray) -> Neighbourhood:
-    """Where the transitions (·, action, next_obs) lie among the stored (obs, action, next_obs), by G's input (s', a)."""
-    return _neighbourhood(stored, np.concatenate([stored[2], stored[1]], axis=1), np.concatenate([next_obs, action], axis=1))
-
-
-def arm_input_neighbourhood(stored: tuple[np.ndarray, np.ndarray, np.ndarray], obs: np.ndarray,
-                            action: np.ndarray) -> Neighbourhood:
-    """Where the transitions (obs, action, ·) lie among the stored ones, by the arm's input (s, a)."""
-    return _neighbourhood(stored, np.concatenate([stored[0], stored[1]], axis=1), np.concatenate([obs, action], axis=1))
-
-
-def _neighbourhood(stored: tuple[np.ndarray, np.ndarray, np.ndarray], stored_key: np.ndarray,
-                   fresh_key: np.ndarray) -> Neighbourhood:
-    old_obs, old_action, old_next_obs = stored
-    distance, index = nearest(stored_key, fresh_key, NEIGHBOURS)
-    return Neighbourhood(distance, torch.from_numpy(old_obs[index]), torch.from_numpy(old_action[index]),
-                         torch.from_numpy(old_next_obs[index]))
-
-
-def newest_episode_neighbourhoods(buffer: EpisodeReplayBuffer,
-                                  episode_length: int) -> tuple[Neighbourhood, Neighbourhood] | None:
-    """The newest episode's neighbourhoods among the buffer's older transitions, by G's input and by the
-    arm's input (None: too few yet)."""
-    if buffer.size - episode_length < SPACING_PROBES:
-        return None
-    obs, action, next_obs = buffer.last_transitions(episode_length)
-    stored = buffer.spread_transitions(episode_length, REFERENCE_SIZE)
-    return neighbourhood(stored, action, next_obs), arm_input_neighbourhood(stored, obs, action)
 
 
 @dataclass(frozen=True)
@@ -215,12 +125,6 @@ class EpisodeSignals:
         return int(env_step), cls(float(error), *(None if value is None else float(value) for value in values))
 
 
-def transition_errors(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor,
-                      next_obs: torch.Tensor) -> torch.Tensor:
-    """G's squared parent error of each transition (mean over the state's dimensions), over any leading shape."""
-    return (retrieval(next_obs, action) - obs).pow(2).mean(dim=-1)
-
-
 def episode_signals(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
                     hood: Neighbourhood | None, arm_hood: Neighbourhood | None = None) -> EpisodeSignals:
     """G's signals on a fresh episode's transitions (no gradient); hood: its neighbourhood by G's input,
@@ -239,11 +143,6 @@ def episode_signals(retrieval: RetrievalNetwork, obs: torch.Tensor, action: torc
         return EpisodeSignals(error, familiar_error, share, ratio, _ratio(fresh, stored), arm_share, sa_ratio)
 
 
-def neighbour_errors(retrieval: RetrievalNetwork, hood: Neighbourhood) -> torch.Tensor:
-    """(n,) G's mean error on each fresh transition's stored neighbours."""
-    return transition_errors(retrieval, hood.obs, hood.action, hood.next_obs).mean(dim=1)
-
-
 def _familiar_ratio(fresh: torch.Tensor, stored: torch.Tensor, familiar: torch.Tensor) -> tuple[float, float | None]:
     """(the share of familiar transitions, the local ratio on them; None where none is)."""
     share = float(familiar.float().mean())
@@ -252,47 +151,7 @@ def _familiar_ratio(fresh: torch.Tensor, stored: torch.Tensor, familiar: torch.T
 
 def _ratio(fresh: torch.Tensor, stored: torch.Tensor) -> float:
     """G's summed error on fresh transitions against its summed error on their stored neighbours."""
-    return (float(fresh.sum()) + _ERROR_FLOOR) / (float(stored.sum()) + _ERROR_FLOOR)
-
-
-CHANGED_PROBES = 1024  # older transitions held out of the reference: G's per-transition ratios where nothing changed
-CHANGED_RATIO = 4.0    # a transition whose ratio exceeds this no longer does what the arm did there
-CHANGED_WINDOW = 2048  # at most this many of the newest transitions are measured
-
-
-def transition_ratios(retrieval: RetrievalNetwork, stored: tuple[np.ndarray, np.ndarray, np.ndarray],
-                      obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
-    """G's error on each transition over its mean error on the stored neighbours of the same (s, a), for the
-    transitions familiar by (s, a) (local_sa per transition: about 1 where the arm still does what it did)."""
-    hood = arm_input_neighbourhood(stored, obs, action)
-    with torch.no_grad():
-        fresh = transition_errors(retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs))
-        ratio = (fresh + _ERROR_FLOOR) / (neighbour_errors(retrieval, hood) + _ERROR_FLOOR)
-    return ratio[hood.familiar].numpy()
-
-
-def changed_ratios(retrieval: RetrievalNetwork, buffer: EpisodeReplayBuffer,
-                   window: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """(the per-transition ratios of the newest `window` transitions, those of older transitions held out of the
-    same reference) against the data older than the window; None with too little older data."""
-    if window < 1 or buffer.size - window < REFERENCE_SIZE // 4:
-        return None
-    older = buffer.spread_transitions(window, REFERENCE_SIZE + CHANGED_PROBES)
-    held_out = np.zeros(len(older[0]), dtype=bool)
-    held_out[evenly_spaced(len(held_out), CHANGED_PROBES)] = True
-    stored = tuple(part[~held_out] for part in older)
-    return (transition_ratios(retrieval, stored, *buffer.last_transitions(window)),
-            transition_ratios(retrieval, stored, *(part[held_out] for part in older)))
-
-
-def changed_share(fresh_ratios: np.ndarray, older_ratios: np.ndarray, cut: float) -> float:
-    """The share of fresh transitions whose ratio exceeds cut beyond the share of older ones that do (where
-    the arm did not change), as a share of those that could: about 0 on an unchanged arm, 1 where nothing G
-    knew of the arm still holds."""
-    if len(fresh_ratios) == 0 or len(older_ratios) == 0:
-        return 1.0
-    fresh, older = float(np.mean(fresh_ratios > cut)), float(np.mean(older_ratios > cut))
-    return float(np.clip((fresh - older) / max(1.0 - older, 1e-9), 0.0, 1.0))
+    return (float(fresh.sum()) + ERROR_FLOOR) / (float(stored.sum()) + ERROR_FLOOR)
 
 
 def detector_settings(config: Any) -> DetectorSettings:

@@ -8,7 +8,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from winflow_ros.flownets.adaptation import BatchPlan, StoredInputs
+from winflow_ros.flownets.adaptation import BatchPlan
+from winflow_ros.flownets.neighbours import StoredInputs
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.losses import FLOW_LOSSES
 from winflow_ros.flownets.losses.batch import FlowBatch
