@@ -293,14 +293,13 @@ def print_tables(runs: list[dict[str, Any]], base: dict[str, Any], configs: list
                                                       threshold, window=2) for run in mine]
                 line += f" | recovered after {recovered}"
             if name not in references:
-                delays = [next((d["after_switch"] for d in run["detections"] if d["after_switch"] <= run["repair_step"]), None)
-                          for run in mine]
+                under_fault = [[d for d in run["detections"] if d["after_switch"] <= run["repair_step"]] for run in mine]
+                delays = [found[0]["after_switch"] if found else None for found in under_fault]
                 reverts = [next((d["after_repair"] for d in run["detections"] if d["after_repair"] > 0), None) for run in mine]
-                extra = [max(0, sum(1 for d in run["detections"] if d["after_switch"] <= run["repair_step"]) - 1) for run in mine]
+                extra = [max(0, len(found) - 1) for found in under_fault]
                 # the share of transitions the first detection found changed (None: run stored before it was measured)
-                changed = [next((round(d["changed_share"], 2) if "changed_share" in d else None
-                                 for d in run["detections"] if d["after_switch"] <= run["repair_step"]), None)
-                           for run in mine]
+                changed = [round(found[0]["changed_share"], 2) if found and "changed_share" in found[0] else None
+                           for found in under_fault]
                 line += (f" | sampled {statistics.fmean(run['sampled_final'] for run in mine):6.2f} | detected after "
                          f"{delays} (changed {changed}) | extra detections {extra}")
                 if args.repair_steps:

@@ -146,7 +146,7 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
     assert (after.target_update_rate, after.retrieval_updates, after.stale_inflow, after.flow_updates) == (
         0.005, 10, "observed", 50)
     # With adapt_share_follows_change the lasting share is scaled by how much of the arm the change altered.
-    monitor.changed, Config.adapt_share_follows_change = 0.4, True
+    monitor.detections[-1]["changed_share"], Config.adapt_share_follows_change = 0.4, True
     assert monitor.plan(Config, records[1]["env_step"] + 2_000, buffer_size=10_000).recent_fraction == 0.25 * 0.4
     assert monitor.plan(Config, records[1]["env_step"] + 100, buffer_size=10_000).recent_fraction == 0.5
     Config.reaction = False

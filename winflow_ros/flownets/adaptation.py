@@ -178,9 +178,6 @@ class FaultMonitor:
         self.signals: list[SignalRecord] = []
         self.reacting_from: int | None = None  # change point of the detection being reacted to
         self.reacting_until = 0                # env step the reaction ends at
-        # share of the arm's transitions the last change made G's model miss (changed_share): how much of the
-        # older data it made wrong, 1 where not measured
-        self.changed = 1.0
 
     def test_episode(self, retrieval: RetrievalNetwork, buffer: EpisodeReplayBuffer, episode_length: int,
                      env_step: int, config: Any, precision: str) -> dict[str, Any] | None:
@@ -198,8 +195,7 @@ class FaultMonitor:
                 # G has not trained on this episode yet: it is still the model of the arm before the change.
                 window = min(max(env_step - record["change_step"], episode_length), CHANGED_WINDOW, buffer.size)
                 ratios = changed_ratios(retrieval, buffer, window)
-                self.changed = 1.0 if ratios is None else changed_share(*ratios, CHANGED_RATIO)
-                record["changed_share"] = self.changed
+                record["changed_share"] = 1.0 if ratios is None else changed_share(*ratios, CHANGED_RATIO)
         return record
 
     def observe_episode(
@@ -248,6 +244,11 @@ class FaultMonitor:
             self.reacting_until = env_step + react_for
         return record
 
+    @property
+    def changed(self) -> float:
+        """The last detection's changed_share: how much of the older data it made wrong (1 where not measured)."""
+        return float(self.detections[-1].get("changed_share", 1.0)) if self.detections else 1.0
+
     @staticmethod
     def _frozen_copy(retrieval: RetrievalNetwork) -> RetrievalNetwork:
         reference = copy.deepcopy(retrieval)
@@ -294,7 +295,6 @@ class FaultMonitor:
             "signals": [list(pair) for pair in self.signals],
             "reacting_from": -1 if self.reacting_from is None else self.reacting_from,
             "reacting_until": self.reacting_until,
-            "changed": self.changed,
         }
 
     def load_state_dict(self, state: dict[str, Any], retrieval: RetrievalNetwork) -> None:
@@ -314,4 +314,3 @@ class FaultMonitor:
         start = int(state["reacting_from"])
         self.reacting_from = None if start < 0 else start
         self.reacting_until = int(state["reacting_until"])
-        self.changed = float(state.get("changed", 1.0))  # not kept before adapt_share_follows_change
