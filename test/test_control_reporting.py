@@ -71,6 +71,8 @@ def test_a_report_publishes_the_adaptation_then_the_phase_then_the_episode_recor
     assert ports.training_returns == [ports.records[0]["return"]]
     reporter.report(outcome(agent, adaptation=dataclasses.replace(adaptation, changed_share=0.42)))
     assert ports.warnings("signal 0.05, baseline 0.002; 42% of its transitions changed); reacting until")
+    reporter.report(outcome(agent, adaptation=dataclasses.replace(adaptation, flow_reset="last")))
+    assert ports.warnings("reacting until env step 5500, F re-initialised (its output layer)")
 
 
 def test_evaluation_and_act_only_returns_stay_off_the_training_return_topic(agent):

@@ -362,7 +362,7 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
         seed=4, flow_hidden=64, flow_updates_per_episode=10, flow_batch_size=64, candidate_actions=256,
         buffer_capacity=10_000, warmup_steps=1_000, matmul_precision="ieee",
         adapt_steps=1_000, adapt_recent_fraction=0.5, adapt_target_rate=0.05, adapt_retrieval_updates=20,
-        greedy_average_rate=0.001,
+        greedy_average_rate=0.001, adapt_flow_reset="last",
     )
     agent = WINFlowNetsAgent(config, 10, 2)
     env = make_env(seed=4)
@@ -377,6 +377,14 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
             # The average of F restarted at the detection: it holds this episode's updates only.
             assert 0 < agent.flow_update.averaged_updates < agent.flow_updates
             assert agent.flow_update.averaged_updates == config.adapt_flow_updates_per_episode  # reacting
+            # F's output layer was re-initialised at the detection: Adam's moments for it hold this episode's steps.
+            steps = {name: int(agent.flow_update.optimizer.state[parameter]["step"])
+                     for name, parameter in agent.flow.named_parameters()}
+            output = f"body.{len(agent.flow.body) - 1}"
+            assert {name: count for name, count in steps.items() if name.startswith(output)} == {
+                f"{output}.weight": config.adapt_flow_updates_per_episode, f"{output}.bias": config.adapt_flow_updates_per_episode}
+            assert {count for name, count in steps.items() if not name.startswith(output)} == {agent.flow_updates}
+            assert agent.last_detection["flow_reset"] == "last"
     (detection,) = agent.detections
     assert detection["kind"] == "change" and detection["env_step"] - 5_000 <= 1_000
     assert 4_500 <= detection["change_step"] <= detection["env_step"]

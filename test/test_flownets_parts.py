@@ -12,7 +12,7 @@ from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.flow_update import FlowUpdate, emphasised_window
 from winflow_ros.flownets.losses import FLOW_LOSSES
 from winflow_ros.flownets.neighbours import StoredInputs
-from winflow_ros.flownets.networks import FlowNetwork, RetrievalNetwork
+from winflow_ros.flownets.networks import FlowEnsemble, FlowNetwork, RetrievalNetwork
 from winflow_ros.flownets.phases import VARIANT_TABLE, PhaseSchedule
 from winflow_ros.flownets.retrieval_update import RetrievalUpdate
 
@@ -197,6 +197,59 @@ def test_the_greedy_average_is_the_mean_of_fs_iterates_then_an_exponential_one_a
     update.train(1, config, plan, retrieval)
     assert torch.equal(flat_weights(update.average_flow), flat_weights(flow))   # afresh from F
     assert FlowUpdate(flow, 0.1, buffer, np.random.default_rng(0), torch.Generator(), "ieee").average_flow is None
+
+
+@pytest.mark.parametrize("layers", ["last", "all"])
+def test_a_reset_reinitialises_fs_layers_from_its_seed_with_its_copies_and_adams_moments(layers):
+    buffer = filled_buffer(100)
+    config = WINFlowNetsConfig(flow_batch_size=16, flow_lr=0.05)
+    plan, retrieval = BatchPlan(0, 0.0, 0.0, "both", 0.005, 10, 10), RetrievalNetwork(3, 1, 8, 1)
+
+    def trained() -> FlowUpdate:
+        torch.manual_seed(0)
+        update = FlowUpdate(FlowEnsemble(3, 1, 8, 2, count=2, layer_norm=True), config.flow_lr, buffer,
+                            np.random.default_rng(0), torch.Generator().manual_seed(0), "ieee", average_rate=0.1)
+        update.train(5, config, plan, retrieval)
+        return update
+
+    update, twin = trained(), trained()
+    before = {name: value.clone() for name, value in update.flow.state_dict().items()}
+    update.reset(layers, seed=7)
+    twin.reset(layers, seed=7)
+    after = update.flow.state_dict()
+    outputs = {f"flows.{member}.body.{len(update.flow.flows[member].body) - 1}.{part}"
+               for member in (0, 1) for part in ("weight", "bias")}
+    for name, value in after.items():
+        reset = layers == "all" or name in outputs
+        # LayerNorm re-initialises to ones and zeros, which Adam has moved away from in 5 steps.
+        assert torch.equal(value, before[name]) != reset, name
+        assert torch.equal(value, twin.flow.state_dict()[name])   # the same seed, the same weights
+    for copy_of_flow in (update.target_flow, update.average_flow):
+        assert torch.equal(flat_weights(copy_of_flow), flat_weights(update.flow))
+    assert update.averaged_updates == 0
+    moments = {id(parameter) for parameter in update.optimizer.state}
+    reset_ids = {id(parameter) for name, parameter in update.flow.named_parameters() if layers == "all" or name in outputs}
+    assert not moments & reset_ids
+    assert len(moments) == (0 if layers == "all" else len(list(update.flow.parameters())) - len(reset_ids))
+    update.train(1, config, plan, retrieval)   # Adam starts the reset weights' moments afresh
+    assert all(int(update.optimizer.state[parameter]["step"]) == (1 if id(parameter) in reset_ids else 6)
+               for parameter in update.flow.parameters())
+
+
+def test_f_is_reset_only_at_a_reacting_detection_that_found_the_arm_changed():
+    config = WINFlowNetsConfig(adapt_flow_reset="last", adapt_reset_min_change=0.1)
+    monitor = FaultMonitor(detector_settings(config))
+    assert monitor.flow_reset(config) == "none"   # nothing detected
+    monitor.detections.append({"kind": "change", "env_step": 100, "changed_share": 0.25})
+    assert monitor.flow_reset(config) == "last"
+    assert monitor.flow_reset(config.replace(adapt_flow_reset="all")) == "all"
+    assert monitor.flow_reset(config.replace(reaction=False)) == "none"
+    assert monitor.flow_reset(config.replace(adapt_flow_reset="none")) == "none"
+    monitor.detections.append({"kind": "change", "env_step": 200, "changed_share": 0.03})   # G still fits the arm
+    assert monitor.flow_reset(config) == "none"
+    assert monitor.flow_reset(config.replace(adapt_reset_min_change=0.0)) == "last"
+    monitor.detections.append({"kind": "revert", "env_step": 300})   # not measured: counts as all changed
+    assert monitor.flow_reset(config) == "last"
 
 
 def test_the_reaction_widens_sampling_only_while_it_runs():

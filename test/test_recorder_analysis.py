@@ -68,7 +68,7 @@ LEVELS = {"actuator_damage": -10.0, "reduced_rom": -10.0}  # the designed runs' 
 def _detection(env_step: int, wall_time: float, kind: str = "change", changed_share: float | None = None) -> str:
     record = {"kind": kind, "env_step": env_step, "change_step": env_step - 100, "signal": 0.05,
               "baseline": 0.006, "statistic": 8.5, "reacting_until": env_step + 5000, "wall_time": wall_time}
-    return json.dumps(record if changed_share is None else {**record, "changed_share": changed_share})
+    return json.dumps(record if changed_share is None else {**record, "changed_share": changed_share, "flow_reset": "last"})
 
 
 def designed_run() -> list[tuple[str, float, str]]:
@@ -80,7 +80,7 @@ def designed_run() -> list[tuple[str, float, str]]:
     for i in range(1, 101):
         ret = -40.0 if i <= 20 else -25.0 if 50 < i <= 60 else -30.0 if i > 80 else -10.0
         records.append(("/learning/episode", t0 + i, _episode(i, ret, "warmup" if i <= 20 else "dual")))
-        if i in (30, 53):  # the false alarm as a record from before changed_share, the damage with it
+        if i in (30, 53):  # the false alarm as a record from before changed_share, the damage with it (and a reset)
             records.append(("/learning/adaptation", t0 + i + 0.1,
                             _detection(50 * i, t0 + i + 0.1, changed_share=0.9 if i == 53 else None)))
         if i == 50:
@@ -128,8 +128,8 @@ def test_analysis_of_a_designed_run(tmp_path: Path, storage: StoragePlugin) -> N
         "pre_fault_return": -10.0, "post_fault_return": -10.0, "post_fault_first_return": -25.0,
         "steps_to_recover": 1000, "recovery_threshold": pytest.approx(-10.18), "recovery_reference": -10.0,
         "detection_step": 2650, "detection_delay": 150, "false_alarms": 1,
-        "detections": [{"kind": "change", "env_step": 1500, "changed_share": None},
-                       {"kind": "change", "env_step": 2650, "changed_share": 0.9}],
+        "detections": [{"kind": "change", "env_step": 1500, "changed_share": None, "flow_reset": "none"},
+                       {"kind": "change", "env_step": 2650, "changed_share": 0.9, "flow_reset": "last"}],
         "final_performance": -30.0,
         "final_performance_std": 0.0, "pre_fault_sampled_return": -10.0, "final_sampled_return": -30.0, "window": 10,
         "act_only_episodes": 0, "restarts": 0,

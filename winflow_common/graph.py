@@ -196,7 +196,8 @@ class AdaptationRecord:
     before the last change fell back (a repair). env_step is the agent's env steps at the detection,
     change_step Page's estimate of where the change began; reacting_until the env step the reaction
     ends at (env_step when the reaction is off); changed_share the share of the arm's transitions since the
-    change that no longer do what G knew of the arm (nan: not measured, as in records written before it).
+    change that no longer do what G knew of the arm (nan: not measured, as in records written before it);
+    flow_reset what of F the reaction re-initialised ("none", "last": its output layer, "all").
     """
 
     kind: str
@@ -207,6 +208,7 @@ class AdaptationRecord:
     statistic: float  # the CUSUM statistic, in spreads
     reacting_until: int
     changed_share: float = math.nan
+    flow_reset: str = "none"
     sim_time: float | None = None
     wall_time: float = field(default_factory=time.time)
 
@@ -225,7 +227,9 @@ class AdaptationRecord:
             signal=_finite_or_nan(values.get("signal")), baseline=_finite_or_nan(values.get("baseline")),
             statistic=_finite_or_nan(values.get("statistic")),
             reacting_until=_int(values.get("reacting_until"), steps),
-            changed_share=_finite_or_nan(values.get("changed_share")), sim_time=_finite(values.get("sim_time")),
+            changed_share=_finite_or_nan(values.get("changed_share")),
+            flow_reset=values["flow_reset"] if isinstance(values.get("flow_reset"), str) else "none",
+            sim_time=_finite(values.get("sim_time")),
             wall_time=_finite_or_nan(values.get("wall_time")),
         )
 

@@ -162,7 +162,8 @@ def _detection(text: str, receive_time: float) -> Detection | None:
     return Detection(kind=record.kind, env_steps=record.env_step, change_step=record.change_step,
                      time=record.wall_time if math.isfinite(record.wall_time) else receive_time,
                      sim_time=record.sim_time,
-                     changed_share=record.changed_share if math.isfinite(record.changed_share) else None)
+                     changed_share=record.changed_share if math.isfinite(record.changed_share) else None,
+                     flow_reset=record.flow_reset)
 
 
 def readable_bag(bag: Path, out_dir: Path) -> tuple[Path, str | None]:

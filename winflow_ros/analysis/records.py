@@ -74,6 +74,7 @@ class Detection:
     sim_time: float | None = None
     position: float = 0.0
     changed_share: float | None = None  # of the arm's transitions since the change (None: not measured)
+    flow_reset: str = "none"  # what of F the reaction re-initialised: none, last, all
 
 
 @dataclass(frozen=True)

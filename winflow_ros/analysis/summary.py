@@ -171,7 +171,8 @@ def summary_record(run: RunLog, summary: Summary) -> dict:
         "detection_step": first.detection_step if first else None,
         "detection_delay": first.detection_delay if first else None,
         "false_alarms": summary.false_alarms,
-        "detections": [{"kind": d.kind, "env_step": d.env_steps, "changed_share": d.changed_share}
+        "detections": [{"kind": d.kind, "env_step": d.env_steps, "changed_share": d.changed_share,
+                        "flow_reset": d.flow_reset}
                        for d in run.detections],
         "final_performance": summary.final_mean,
         "final_performance_std": summary.final_std,

@@ -265,6 +265,14 @@ class FaultMonitor:
             return scale / config.adapt_sampling_temperature
         return scale
 
+    def flow_reset(self, config: Any) -> str:
+        """What of F a detection just made re-initialises (config.adapt_flow_reset, or "none"): only a
+        reacting detection whose changed_share reaches adapt_reset_min_change, so a detection that found
+        the arm as G knew it (a rise of G's error without a change) does not throw F's fit away."""
+        if not config.reaction or not self.detections or self.changed < config.adapt_reset_min_change:
+            return "none"
+        return config.adapt_flow_reset
+
     def plan(self, config: Any, env_steps: int, buffer_size: int) -> BatchPlan:
         """The sampling and update settings for the updates at env_steps."""
         if not config.reaction or self.reacting_from is None:

@@ -30,6 +30,7 @@ from winflow_ros.flownets.temperature import BetaTuner
 from winflow_common.validation import finite_vector
 
 _ACTOR_STREAM = 1_000
+_RESET_STREAM = 2_000
 
 
 def _scalar(label: str, value: Any) -> float:
@@ -271,6 +272,11 @@ class WINFlowNetsAgent(Checkpointable):
             self.retrieval, self.flow_buffer, episode_length, self.env_steps, config, self.precision)
         if self.last_detection is not None and config.reaction:
             self.flow_update.restart_average()
+            layers = self.monitor.flow_reset(config)
+            self.last_detection["flow_reset"] = layers
+            if layers != "none":
+                seed = np.random.SeedSequence(config.seed, spawn_key=(_RESET_STREAM, len(self.detections)))
+                self.flow_update.reset(layers, torch_seed(seed))
         plan = self.monitor.plan(config, self.env_steps, self.flow_buffer.size)
         tuned: dict[str, float] = {}
         if self.beta_tuner is not None:

@@ -32,7 +32,7 @@ RUNTIME_FIELDS = frozenset({
     "flow_target_entropy", "flow_beta_lr", "candidate_actions", "greedy_refine_actions",
     "detector_min_ratio", "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_recent_fraction_after", "adapt_share_follows_change", "adapt_target_rate", "adapt_retrieval_updates",
     "adapt_retrieval_recent_fraction", "adapt_stale_inflow", "adapt_sampling_temperature",
-    "adapt_flow_updates_per_episode",
+    "adapt_flow_updates_per_episode", "adapt_flow_reset", "adapt_reset_min_change",
 })
 
 
@@ -41,6 +41,7 @@ INFLOW_EDGES = ("retrieved", "observed", "per_edge")
 OUTFLOW_SAMPLINGS = ("uniform", "stratified")
 DETECTOR_SIGNALS = ("episode", "familiar", "local", "local_all", "local_sa")
 STALE_INFLOWS = ("both", "observed", "retrieved", "familiar")
+FLOW_RESETS = ("none", "last", "all")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,6 +256,10 @@ class WINFlowNetsConfig:
         help="training actions drawn from softmax(beta F / this) while reacting (1: as always)")
     adapt_flow_updates_per_episode: int = _int(50, 0, 10_000, section=_FAULTS,
         help="F updates per episode while reacting")
+    adapt_flow_reset: str = _field("none", _Rule(str, choices=FLOW_RESETS), section=_FAULTS, probe=True,
+        help="at a detection, re-initialise F (with its copies and Adam's moments): none, last (its output layer), all (every layer; the buffer and G are kept)")
+    adapt_reset_min_change: float = _field(0.1, _Rule(float, 0.0, 1.0), section=_FAULTS, probe=True,
+        help="adapt_flow_reset only at a detection whose changed_share reaches this (later detections under reduced ROM measured 0.01-0.07: no change of the arm; first ones 0.23-0.42, actuator damage 0.81-0.96)")
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):

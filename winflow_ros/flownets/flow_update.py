@@ -121,6 +121,26 @@ class FlowUpdate:
         self.averaged_updates += 1
         _move_towards(self.average_flow, self.flow, max(self.average_rate, 1.0 / self.averaged_updates))
 
+    def reset(self, layers: str, seed: int) -> None:
+        """Re-initialise F's output layer ("last") or every layer ("all") as at construction, from `seed`;
+        F's copies restart from the reset F and Adam forgets its moments for the new weights. A reset
+        against what F fitted to the arm as it was (primacy bias: Nikishin et al. 2022); the buffer and
+        G are kept, so F re-learns from what still holds."""
+        modules = [module for module in self.flow.modules() if isinstance(module, (torch.nn.Linear, torch.nn.LayerNorm))]
+        if layers == "last":
+            modules = [module.body[-1] for module in self.flow.modules() if isinstance(module, FlowNetwork)]
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            for module in modules:
+                module.reset_parameters()
+        reset = {id(parameter) for module in modules for parameter in module.parameters()}
+        for parameter in [parameter for parameter in self.optimizer.state if id(parameter) in reset]:
+            del self.optimizer.state[parameter]
+        for copy_of_flow in (self.target_flow, self.average_flow):
+            if copy_of_flow is not None:
+                copy_of_flow.load_state_dict(self.flow.state_dict())
+        self.restart_average()
+
     def restart_average(self) -> None:
         """The next update starts the average afresh from F (after a change of the arm, F's older
         iterates describe the arm as it was)."""
