@@ -114,3 +114,4 @@ winflow_policy:
     adapt_sampling_temperature: 1.0  # training actions drawn from softmax(beta F / this) while reacting (1: as always)
     adapt_flow_reset: none          # at a detection, re-initialise F (with its copies and Adam's moments): none, last (its output layer), all (every layer; the buffer and G are kept)
     adapt_reset_min_change: 0.1     # adapt_flow_reset only at a detection whose changed_share reaches this (later detections under reduced ROM measured 0.01-0.07: no change of the arm; first ones 0.23-0.42, actuator damage 0.81-0.96)
+    adapt_react_min_change: 0.0     # a detection whose changed_share is below this is recorded but not reacted to: the reaction in progress, its change point and F stay as they were (0: every detection reacts)

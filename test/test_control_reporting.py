@@ -58,6 +58,7 @@ def test_the_adaptation_record_reacts_until_the_monitors_end_or_not_at_all(agent
     assert adaptation_record(agent, {**DETECTION, "changed_share": 0.3}, None).changed_share == 0.3
     agent_without_reaction = WINFlowNetsAgent(TINY.replace(reaction=False), task.OBSERVATION_SIZE, task.ACTION_SIZE)
     assert adaptation_record(agent_without_reaction, DETECTION, None).reacting_until == 500
+    assert adaptation_record(agent, {**DETECTION, "reacted": False}, None).reacting_until == 500   # below the floor
 
 
 def test_a_report_publishes_the_adaptation_then_the_phase_then_the_episode_record_last(agent):

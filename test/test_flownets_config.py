@@ -79,6 +79,7 @@ BAD_VALUES = {
     "adapt_flow_updates_per_episode": [-1, 1.5],
     "adapt_flow_reset": ["first", True, ""],
     "adapt_reset_min_change": [-0.1, 1.5, "high"],
+    "adapt_react_min_change": [-0.1, 1.5, None],
 }
 
 

@@ -252,6 +252,23 @@ def test_f_is_reset_only_at_a_reacting_detection_that_found_the_arm_changed():
     assert monitor.flow_reset(config) == "last"
 
 
+def test_a_detection_below_the_react_floor_leaves_the_reaction_as_it_was():
+    config = WINFlowNetsConfig(adapt_react_min_change=0.1)
+    monitor = FaultMonitor(detector_settings(config))
+    before = (4_000, 9_000)   # reacting to an earlier change
+    for share, reacted in ((0.03, False), (0.3, True)):
+        monitor.reacting_from, monitor.reacting_until = 12_000, 17_000   # what the detection at 12 050 started
+        record = {"kind": "change", "env_step": 12_050, "changed_share": share}
+        monitor.decide_reaction(record, config, before)
+        assert record["reacted"] is reacted
+        assert (monitor.reacting_from, monitor.reacting_until) == ((12_000, 17_000) if reacted else before)
+    record = {"kind": "change", "env_step": 12_050, "changed_share": 0.9}
+    monitor.decide_reaction(record, config.replace(reaction=False), (None, 0))
+    assert record["reacted"] is False and (monitor.reacting_from, monitor.reacting_until) == (None, 0)
+    monitor.detections.append({**record, "reacted": False})
+    assert monitor.flow_reset(config.replace(adapt_flow_reset="last")) == "none"
+
+
 def test_the_reaction_widens_sampling_only_while_it_runs():
     config = WINFlowNetsConfig(adapt_sampling_temperature=4.0)
     monitor = FaultMonitor(detector_settings(config))

@@ -41,7 +41,7 @@ def adaptation_record(agent: WINFlowNetsAgent, detection: dict[str, Any], sim_ti
     return AdaptationRecord(
         kind=detection["kind"], env_step=detection["env_step"], change_step=detection["change_step"],
         signal=detection["signal"], baseline=detection["baseline"], statistic=detection["statistic"],
-        reacting_until=agent.monitor.reacting_until if agent.config.reaction else detection["env_step"],
+        reacting_until=agent.monitor.reacting_until if detection.get("reacted", agent.config.reaction) else detection["env_step"],
         changed_share=detection.get("changed_share", math.nan), flow_reset=detection.get("flow_reset", "none"),
         sim_time=sim_time)
 
@@ -97,7 +97,7 @@ class Reporter:
     def _report_adaptation(self, record: AdaptationRecord) -> None:
         self._ports.publish_adaptation(record)
         reaction = (f"reacting until env step {record.reacting_until}" if record.reacting_until > record.env_step
-                    else "reaction off")
+                    else "no reaction")
         if record.flow_reset != "none":
             reaction += f", F re-initialised ({'its output layer' if record.flow_reset == 'last' else 'every layer'})"
         changed = (f"; {record.changed_share:.0%} of its transitions changed" if math.isfinite(record.changed_share)

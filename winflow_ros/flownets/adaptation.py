@@ -183,6 +183,7 @@ class FaultMonitor:
                      env_step: int, config: Any, precision: str) -> dict[str, Any] | None:
         """Test the episode just closed in buffer (not yet trained on); the detection record when a test fires."""
         obs, action, next_obs = buffer.last_transitions(episode_length)
+        reaction_before = self.reacting_from, self.reacting_until
         hood, arm_hood = newest_episode_neighbourhoods(buffer, episode_length) or (None, None)
         with matmul_precision(precision):
             record = self.observe_episode(
@@ -196,7 +197,17 @@ class FaultMonitor:
                 window = min(max(env_step - record["change_step"], episode_length), CHANGED_WINDOW, buffer.size)
                 ratios = changed_ratios(retrieval, buffer, window)
                 record["changed_share"] = 1.0 if ratios is None else changed_share(*ratios, CHANGED_RATIO)
+                self.decide_reaction(record, config, reaction_before)
         return record
+
+    def decide_reaction(self, record: dict[str, Any], config: Any, reaction_before: tuple[int | None, int]) -> None:
+        """record["reacted"]: whether the detection starts a reaction. One whose changed_share is below
+        adapt_react_min_change found G's model of the arm before it still fitting nearly everywhere: no
+        change of the arm to react to, so the reaction in progress (or none) and its change point go on
+        as they were (reaction_before: reacting_from and reacting_until before the detection)."""
+        record["reacted"] = bool(config.reaction and record["changed_share"] >= config.adapt_react_min_change)
+        if not record["reacted"]:
+            self.reacting_from, self.reacting_until = reaction_before
 
     def observe_episode(
         self, retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
@@ -269,7 +280,8 @@ class FaultMonitor:
         """What of F a detection just made re-initialises (config.adapt_flow_reset, or "none"): only a
         reacting detection whose changed_share reaches adapt_reset_min_change, so a detection that found
         the arm as G knew it (a rise of G's error without a change) does not throw F's fit away."""
-        if not config.reaction or not self.detections or self.changed < config.adapt_reset_min_change:
+        if (not config.reaction or not self.detections or not self.detections[-1].get("reacted", True)
+                or self.changed < config.adapt_reset_min_change):
             return "none"
         return config.adapt_flow_reset
 

@@ -270,7 +270,7 @@ class WINFlowNetsAgent(Checkpointable):
             return {**losses, **phase_updates}
         self.last_detection = self.monitor.test_episode(
             self.retrieval, self.flow_buffer, episode_length, self.env_steps, config, self.precision)
-        if self.last_detection is not None and config.reaction:
+        if self.last_detection is not None and self.last_detection["reacted"]:
             self.flow_update.restart_average()
             layers = self.monitor.flow_reset(config)
             self.last_detection["flow_reset"] = layers

@@ -33,6 +33,7 @@ RUNTIME_FIELDS = frozenset({
     "detector_min_ratio", "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_recent_fraction_after", "adapt_share_follows_change", "adapt_target_rate", "adapt_retrieval_updates",
     "adapt_retrieval_recent_fraction", "adapt_stale_inflow", "adapt_sampling_temperature",
     "adapt_flow_updates_per_episode", "adapt_flow_reset", "adapt_reset_min_change",
+    "adapt_react_min_change",
 })
 
 
@@ -260,6 +261,8 @@ class WINFlowNetsConfig:
         help="at a detection, re-initialise F (with its copies and Adam's moments): none, last (its output layer), all (every layer; the buffer and G are kept)")
     adapt_reset_min_change: float = _field(0.1, _Rule(float, 0.0, 1.0), section=_FAULTS, probe=True,
         help="adapt_flow_reset only at a detection whose changed_share reaches this (later detections under reduced ROM measured 0.01-0.07: no change of the arm; first ones 0.23-0.42, actuator damage 0.81-0.96)")
+    adapt_react_min_change: float = _field(0.0, _Rule(float, 0.0, 1.0), section=_FAULTS, probe=True,
+        help="a detection whose changed_share is below this is recorded but not reacted to: the reaction in progress, its change point and F stay as they were (0: every detection reacts)")
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
