@@ -257,11 +257,11 @@ class WINFlowNetsConfig:
         help="training actions drawn from softmax(beta F / this) while reacting (1: as always)")
     adapt_flow_updates_per_episode: int = _int(50, 0, 10_000, section=_FAULTS,
         help="F updates per episode while reacting")
-    adapt_flow_reset: str = _field("none", _Rule(str, choices=FLOW_RESETS), section=_FAULTS, probe=True,
+    adapt_flow_reset: str = _field("last", _Rule(str, choices=FLOW_RESETS), section=_FAULTS,
         help="at a detection, re-initialise F (with its copies and Adam's moments): none, last (its output layer), all (every layer; the buffer and G are kept)")
-    adapt_reset_min_change: float = _field(0.1, _Rule(float, 0.0, 1.0), section=_FAULTS, probe=True,
+    adapt_reset_min_change: float = _field(0.1, _Rule(float, 0.0, 1.0), section=_FAULTS,
         help="adapt_flow_reset only at a detection whose changed_share reaches this (later detections under reduced ROM measured 0.01-0.07: no change of the arm; first ones 0.23-0.42, actuator damage 0.81-0.96)")
-    adapt_react_min_change: float = _field(0.0, _Rule(float, 0.0, 1.0), section=_FAULTS, probe=True,
+    adapt_react_min_change: float = _field(0.1, _Rule(float, 0.0, 1.0), section=_FAULTS,
         help="a detection whose changed_share is below this is recorded but not reacted to: the reaction in progress, its change point and F stay as they were (0: every detection reacts)")
 
     def __post_init__(self) -> None:
