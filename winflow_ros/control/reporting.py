@@ -41,7 +41,8 @@ def adaptation_record(agent: WINFlowNetsAgent, detection: dict[str, Any], sim_ti
     return AdaptationRecord(
         kind=detection["kind"], env_step=detection["env_step"], change_step=detection["change_step"],
         signal=detection["signal"], baseline=detection["baseline"], statistic=detection["statistic"],
-        reacting_until=agent.monitor.reacting_until if detection.get("reacted", agent.config.reaction) else detection["env_step"],
+        reacting_until=(agent.monitor.reacting_until if detection.get("reacted", agent.config.reaction)
+                        else detection["env_step"]),
         changed_share=detection.get("changed_share", math.nan), flow_reset=detection.get("flow_reset", "none"),
         sim_time=sim_time)
 

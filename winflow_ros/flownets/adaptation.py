@@ -43,7 +43,11 @@ only, G's parents (of the arm since the change) only, or both only where data si
 near its child state (`StoredInputs.covers`; G has data there) and its observed edge elsewhere.
 
 How much of the older data a change made wrong (`changed_share`, neighbours.changed_share) goes
-into each detection record; with `adapt_share_follows_change` F's lasting share is
+into each detection record. Below `adapt_react_min_change` the detection starts no reaction (G's
+model of the arm before it still fits nearly everywhere; the reaction in progress goes on). From
+`adapt_reset_min_change` on, F is re-initialised as `adapt_flow_reset` says (flow_reset; the agent
+calls FlowUpdate.reset): its output layer by default, so it re-learns values on the arm as it is from
+features and data that still hold. With `adapt_share_follows_change` F's lasting share is
 adapt_recent_fraction_after times it.
 
 What each part does is measured in docs/learning.md ("Adapting to faults").
@@ -280,7 +284,7 @@ class FaultMonitor:
         """What of F a detection just made re-initialises (config.adapt_flow_reset, or "none"): only a
         reacting detection whose changed_share reaches adapt_reset_min_change, so a detection that found
         the arm as G knew it (a rise of G's error without a change) does not throw F's fit away."""
-        if (not config.reaction or not self.detections or not self.detections[-1].get("reacted", True)
+        if (not self.detections or not self.detections[-1].get("reacted", config.reaction)
                 or self.changed < config.adapt_reset_min_change):
             return "none"
         return config.adapt_flow_reset

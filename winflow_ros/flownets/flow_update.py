@@ -126,9 +126,10 @@ class FlowUpdate:
         F's copies restart from the reset F and Adam forgets its moments for the new weights. A reset
         against what F fitted to the arm as it was (primacy bias: Nikishin et al. 2022); the buffer and
         G are kept, so F re-learns from what still holds."""
-        modules = [module for module in self.flow.modules() if isinstance(module, (torch.nn.Linear, torch.nn.LayerNorm))]
         if layers == "last":
             modules = [module.body[-1] for module in self.flow.modules() if isinstance(module, FlowNetwork)]
+        else:
+            modules = [module for module in self.flow.modules() if isinstance(module, (torch.nn.Linear, torch.nn.LayerNorm))]
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             for module in modules:
