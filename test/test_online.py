@@ -260,9 +260,10 @@ def test_progress_lines_come_every_n_reported_episodes():
 def test_a_detection_is_published_logged_and_makes_the_diagnostics_warn():
     """A hair-trigger detector on G's whole-episode error (the sim's states are random here, so the local
     ratio stays near 1): the first change it declares goes out on the adaptation port, as a warning line,
-    and the diagnostics report the reaction while it lasts."""
+    and the diagnostics report the reaction while it lasts. On random states G's model measures no change
+    of the arm (a changed share below the default floor), so the floor is off here to make it react."""
     config = TINY.replace(detector_signal="episode", detector_threshold=0.05, detector_drift=0.01,
-                          detector_min_spread=0.01, adapt_steps=10_000)
+                          detector_min_spread=0.01, adapt_steps=10_000, adapt_react_min_change=0.0)
     loop, ports, _, sim = make_loop(config=config, eval_every_episodes=0)
     while not ports.adaptations and len(ports.records) < 80:
         sim.episode()
