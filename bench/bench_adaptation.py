@@ -243,7 +243,7 @@ def run_all(args: argparse.Namespace, base: dict[str, Any], configs: list[tuple[
     normals = ([] if args.references_only else
                pool.map(normal_phase, [(base, seed, args.normal_steps, args.cache) for seed in args.seeds], chunksize=1))
     jobs = [(name, changes, normal["seed"], fault, normal["path"], args.fault_steps, args.repair_steps, args.eval_every)
-            for normal in normals for fault in args.faults for name, changes in configs]
+            for fault in args.faults for normal in normals for name, changes in configs]  # one fault's runs first
     fresh_jobs = [(seed, fault, args.fault_steps, args.eval_every) for seed in args.seeds for fault in args.faults]
     sac_jobs = [(seed, fault, args.fault_steps, args.eval_every) for seed in sac_seeds for fault in args.faults]
     pending = [pool.apply_async(fault_phase, (job,)) for job in jobs]

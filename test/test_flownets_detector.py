@@ -111,6 +111,10 @@ def _transitions(retrieval: RetrievalNetwork, rng: np.random.Generator, noise: f
     return parent, action, next_obs
 
 
+class ReactConfig:
+    reaction, adapt_steps, adapt_react_min_change, adapt_reset_min_change, adapt_flow_reset = True, 2_000, 0.1, 0.1, "none"
+
+
 def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -120,8 +124,9 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
     for noise, episodes in ((0.05, 60), (0.3, 60), (0.05, 60)):  # intact, broken, repaired
         for _ in range(episodes):
             step += 50
-            record = monitor.observe_episode(retrieval, *_transitions(retrieval, rng, noise), step, react_for=2_000)
+            record = monitor.observe_episode(retrieval, *_transitions(retrieval, rng, noise), step)
             if record is not None:
+                monitor.react(record, ReactConfig)
                 records.append(record)
     assert [record["kind"] for record in records] == ["change", "revert"]
     assert 3_000 < records[0]["env_step"] <= 3_500 and 6_000 < records[1]["env_step"] <= 6_500
@@ -216,7 +221,7 @@ def test_the_local_signal_ignores_new_states_and_faster_motion_and_finds_a_chang
                 transitions, hood = _episode_with_neighbours(retrieval, rng, fresh_noise, stored_noise, novel)
                 if novel:  # far from G's data its error is larger
                     transitions[0][:novel] += 0.5 * torch.randn(novel, 10)
-                record = monitor.observe_episode(retrieval, *transitions, step, 0, hood, signal=signal, min_share=0.2)
+                record = monitor.observe_episode(retrieval, *transitions, step, hood, signal=signal, min_share=0.2)
                 if record is not None:
                     found[signal].append(record["env_step"])
         step_, error, familiar_error, share, local_ratio, local_all_ratio, *_ = monitor.signals[70]  # novel states
@@ -247,7 +252,7 @@ def test_local_sa_keeps_the_stopped_joint_that_the_familiar_cut_by_gs_input_drop
                 if stopped:
                     transitions[0][:stopped] += 0.5 * torch.randn(stopped, 10)  # not where the intact arm led
                 arm_hood = Neighbourhood(np.full(50, 0.5), hood.obs, hood.action, hood.next_obs)
-                record = monitor.observe_episode(retrieval, *transitions, step, 0, hood, arm_hood,
+                record = monitor.observe_episode(retrieval, *transitions, step, hood, arm_hood,
                                                  signal=signal, min_share=0.3)
                 if record is not None:
                     found[signal].append(record["env_step"])
@@ -269,7 +274,7 @@ def test_a_rise_below_min_level_rearms_the_change_test_without_a_detection():
         for noise, episodes in ((0.01, 60), (0.05, 60)):  # error 1e-4, then 25-fold: still 0.0025
             for _ in range(episodes):
                 step += 50
-                monitor.observe_episode(retrieval, *_transitions(retrieval, rng, noise), step, 0, min_level=min_level)
+                monitor.observe_episode(retrieval, *_transitions(retrieval, rng, noise), step, min_level=min_level)
         found[min_level] = monitor.detections
     assert len(found[0.0]) == 1 and found[0.0][0]["level"] < 0.05
     assert found[0.05] == [] and monitor.reference is None

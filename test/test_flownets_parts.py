@@ -236,37 +236,33 @@ def test_a_reset_reinitialises_fs_layers_from_its_seed_with_its_copies_and_adams
                for parameter in update.flow.parameters())
 
 
-def test_f_is_reset_only_at_a_reacting_detection_that_found_the_arm_changed():
-    config = WINFlowNetsConfig(adapt_flow_reset="last", adapt_reset_min_change=0.1)
+def test_a_detection_reacts_and_resets_f_only_where_it_found_the_arm_changed():
+    config = WINFlowNetsConfig(adapt_steps=5_000, adapt_flow_reset="last", adapt_react_min_change=0.1,
+                               adapt_reset_min_change=0.2)
     monitor = FaultMonitor(detector_settings(config))
-    assert monitor.flow_reset(config) == "none"   # nothing detected
-    monitor.detections.append({"kind": "change", "env_step": 100, "changed_share": 0.25})
-    assert monitor.flow_reset(config) == "last"
-    assert monitor.flow_reset(config.replace(adapt_flow_reset="all")) == "all"
-    assert monitor.flow_reset(config.replace(reaction=False)) == "none"
-    assert monitor.flow_reset(config.replace(adapt_flow_reset="none")) == "none"
-    monitor.detections.append({"kind": "change", "env_step": 200, "changed_share": 0.03})   # G still fits the arm
-    assert monitor.flow_reset(config) == "none"
-    assert monitor.flow_reset(config.replace(adapt_reset_min_change=0.0)) == "last"
-    monitor.detections.append({"kind": "revert", "env_step": 300})   # not measured: counts as all changed
-    assert monitor.flow_reset(config) == "last"
+    monitor.reacting_from, monitor.reacting_until = 4_000, 9_000   # reacting to an earlier change
 
+    def react(share: float | None, config: WINFlowNetsConfig = config) -> dict:
+        record = {"kind": "change", "env_step": 12_050, "change_step": 12_000}
+        if share is not None:
+            record["changed_share"] = share
+        monitor.react(record, config)
+        return record
 
-def test_a_detection_below_the_react_floor_leaves_the_reaction_as_it_was():
-    config = WINFlowNetsConfig(adapt_react_min_change=0.1)
-    monitor = FaultMonitor(detector_settings(config))
-    before = (4_000, 9_000)   # reacting to an earlier change
-    for share, reacted in ((0.03, False), (0.3, True)):
-        monitor.reacting_from, monitor.reacting_until = 12_000, 17_000   # what the detection at 12 050 started
-        record = {"kind": "change", "env_step": 12_050, "changed_share": share}
-        monitor.decide_reaction(record, config, before)
-        assert record["reacted"] is reacted
-        assert (monitor.reacting_from, monitor.reacting_until) == ((12_000, 17_000) if reacted else before)
-    record = {"kind": "change", "env_step": 12_050, "changed_share": 0.9}
-    monitor.decide_reaction(record, config.replace(reaction=False), (None, 0))
-    assert record["reacted"] is False and (monitor.reacting_from, monitor.reacting_until) == (None, 0)
-    monitor.detections.append({**record, "reacted": False})
-    assert monitor.flow_reset(config.replace(adapt_flow_reset="last")) == "none"
+    # G still fits the arm: recorded, no reaction; the one in progress and its change point go on
+    assert (react(0.03)["reacted"], react(0.03)["flow_reset"]) == (False, "none")
+    assert (monitor.reacting_from, monitor.reacting_until) == (4_000, 9_000)
+    # changed, but below the reset floor: a reaction from the new change point, F kept
+    assert (react(0.15)["reacted"], react(0.15)["flow_reset"]) == (True, "none")
+    assert (monitor.reacting_from, monitor.reacting_until) == (12_000, 17_050)
+    assert react(0.3)["flow_reset"] == "last"
+    assert react(0.3, config.replace(adapt_flow_reset="all"))["flow_reset"] == "all"
+    assert react(0.3, config.replace(adapt_flow_reset="none"))["flow_reset"] == "none"
+    assert react(None)["flow_reset"] == "last"   # not measured: counts as all changed
+    monitor.reacting_from, monitor.reacting_until = None, 0
+    off = react(0.9, config.replace(reaction=False))
+    assert (off["reacted"], off["flow_reset"]) == (False, "none") and monitor.reacting_from is None
+    assert react(0.9, config.replace(adapt_steps=0))["reacted"] and monitor.reacting_from is None   # F reset only
 
 
 def test_the_reaction_widens_sampling_only_while_it_runs():

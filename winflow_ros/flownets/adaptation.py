@@ -187,12 +187,11 @@ class FaultMonitor:
                      env_step: int, config: Any, precision: str) -> dict[str, Any] | None:
         """Test the episode just closed in buffer (not yet trained on); the detection record when a test fires."""
         obs, action, next_obs = buffer.last_transitions(episode_length)
-        reaction_before = self.reacting_from, self.reacting_until
         hood, arm_hood = newest_episode_neighbourhoods(buffer, episode_length) or (None, None)
         with matmul_precision(precision):
             record = self.observe_episode(
                 retrieval, torch.from_numpy(obs), torch.from_numpy(action), torch.from_numpy(next_obs),
-                env_step, config.adapt_steps if config.reaction else 0, hood, arm_hood,
+                env_step, hood, arm_hood,
                 signal=config.detector_signal, min_share=config.detector_min_share,
                 min_level=config.detector_min_ratio if config.detector_signal in RATIO_SIGNALS else 0.0,
             )
@@ -201,26 +200,32 @@ class FaultMonitor:
                 window = min(max(env_step - record["change_step"], episode_length), CHANGED_WINDOW, buffer.size)
                 ratios = changed_ratios(retrieval, buffer, window)
                 record["changed_share"] = 1.0 if ratios is None else changed_share(*ratios, CHANGED_RATIO)
-                self.decide_reaction(record, config, reaction_before)
+                self.react(record, config)
         return record
 
-    def decide_reaction(self, record: dict[str, Any], config: Any, reaction_before: tuple[int | None, int]) -> None:
-        """record["reacted"]: whether the detection starts a reaction. One whose changed_share is below
-        adapt_react_min_change found G's model of the arm before it still fitting nearly everywhere: no
-        change of the arm to react to, so the reaction in progress (or none) and its change point go on
-        as they were (reaction_before: reacting_from and reacting_until before the detection)."""
-        record["reacted"] = bool(config.reaction and record["changed_share"] >= config.adapt_react_min_change)
-        if not record["reacted"]:
-            self.reacting_from, self.reacting_until = reaction_before
+    def react(self, record: dict[str, Any], config: Any) -> None:
+        """Decide the reaction to a detection and start it. record["reacted"]: a detection whose changed_share
+        (1 where not measured) is below adapt_react_min_change found G's model of the arm before it still
+        fitting nearly everywhere, so there is no change to react to and the reaction in progress (or none)
+        and its change point go on. record["flow_reset"]: what of F the agent re-initialises (adapt_flow_reset
+        from adapt_reset_min_change on, else "none"), so a rise of G's error without a change of the arm does
+        not throw F's fit away."""
+        share = float(record.get("changed_share", 1.0))
+        record["reacted"] = bool(config.reaction and share >= config.adapt_react_min_change)
+        record["flow_reset"] = (config.adapt_flow_reset if record["reacted"] and share >= config.adapt_reset_min_change
+                                else "none")
+        if record["reacted"] and config.adapt_steps > 0:
+            self.reacting_from = record["change_step"]
+            self.reacting_until = record["env_step"] + config.adapt_steps
 
     def observe_episode(
         self, retrieval: RetrievalNetwork, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
-        env_step: int, react_for: int, hood: Neighbourhood | None = None, arm_hood: Neighbourhood | None = None, *,
+        env_step: int, hood: Neighbourhood | None = None, arm_hood: Neighbourhood | None = None, *,
         signal: str = "episode", min_share: float = 0.0, min_level: float = 0.0,
     ) -> dict[str, Any] | None:
         """Test one episode's transitions (before G trains on them); the detection record when a test fires.
 
-        react_for: env steps of reaction to start on a detection (0: detect only). hood, arm_hood: where the
+        Detection only: react() decides and starts the reaction to it. hood, arm_hood: where the
         episode lies in G's older data by G's input and by the arm's (None: not known; only the whole-episode
         error is recorded, or nothing by the arm's input). signal: what
         the tests watch (EpisodeSignals.value); with "familiar", "local" or "local_sa" an episode with fewer than
@@ -254,9 +259,6 @@ class FaultMonitor:
         self.reference = None if kind == "revert" else self._frozen_copy(retrieval)
         record = {"kind": kind, "signal": tested, **detection.to_dict()}
         self.detections.append(record)
-        if react_for > 0:
-            self.reacting_from = detection.change_step
-            self.reacting_until = env_step + react_for
         return record
 
     @property
@@ -279,15 +281,6 @@ class FaultMonitor:
         if config.reaction and self.reacting(env_steps):
             return scale / config.adapt_sampling_temperature
         return scale
-
-    def flow_reset(self, config: Any) -> str:
-        """What of F a detection just made re-initialises (config.adapt_flow_reset, or "none"): only a
-        reacting detection whose changed_share reaches adapt_reset_min_change, so a detection that found
-        the arm as G knew it (a rise of G's error without a change) does not throw F's fit away."""
-        if (not self.detections or not self.detections[-1].get("reacted", config.reaction)
-                or self.changed < config.adapt_reset_min_change):
-            return "none"
-        return config.adapt_flow_reset
 
     def plan(self, config: Any, env_steps: int, buffer_size: int) -> BatchPlan:
         """The sampling and update settings for the updates at env_steps."""

@@ -272,11 +272,9 @@ class WINFlowNetsAgent(Checkpointable):
             self.retrieval, self.flow_buffer, episode_length, self.env_steps, config, self.precision)
         if self.last_detection is not None and self.last_detection["reacted"]:
             self.flow_update.restart_average()
-            layers = self.monitor.flow_reset(config)
-            self.last_detection["flow_reset"] = layers
-            if layers != "none":
+            if self.last_detection["flow_reset"] != "none":
                 seed = np.random.SeedSequence(config.seed, spawn_key=(_RESET_STREAM, len(self.detections)))
-                self.flow_update.reset(layers, torch_seed(seed))
+                self.flow_update.reset(self.last_detection["flow_reset"], torch_seed(seed))
         plan = self.monitor.plan(config, self.env_steps, self.flow_buffer.size)
         tuned: dict[str, float] = {}
         if self.beta_tuner is not None:
