@@ -10,7 +10,7 @@ import pytest
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from winflow_ros.benchmark import cli
-from winflow_ros.benchmark.learners import ReactingReplayBuffer
+from winflow_ros.benchmark.reaction import ReactingReplayBuffer, output_layers, reset_output_layers
 from winflow_ros.benchmark.runs import execute_chain, execute_run
 from winflow_ros.benchmark.spec import ReplayReaction, RunSpec
 
@@ -39,8 +39,16 @@ def filled_buffer(size: int) -> ReplayBuffer:
 
 def test_the_reaction_window_follows_the_latest_detection():
     reaction = ReplayReaction(detections=((300, 250), (900, 880)), steps=100, recent_fraction=0.5, source="x")
-    assert [reaction.window_start(step) for step in (300, 301, 400, 401, 900, 901, 1000, 1001)] == \
-        [None, 250, 250, None, None, 880, 880, None]
+    assert [reaction.window(step) for step in (300, 301, 400, 401, 900, 901, 1000, 1001)] == \
+        [None, (250, 0.5), (250, 0.5), None, None, (880, 0.5), (880, 0.5), None]
+    # the flows' lasting share: from a reaction's end to the next detection
+    lasting = ReplayReaction(detections=((300, 250), (900, 880)), steps=100, recent_fraction=0.5, source="x",
+                             recent_fraction_after=0.25, resets=("last", "none"))
+    assert [lasting.window(step) for step in (300, 400, 401, 900, 901, 1001)] == \
+        [None, (250, 0.5), (250, 0.25), (250, 0.25), (880, 0.5), (880, 0.25)]
+    assert lasting.reset_steps == {300: "last"}
+    assert ReplayReaction(detections=((300, 250),), steps=100, recent_fraction=0.5, source="x",
+                          resets=("none",)).resets == ()   # no reset anywhere: as a reaction stored before resets
 
 
 def test_a_reacting_buffer_draws_its_share_from_the_window_and_otherwise_samples_as_sb3_does():
@@ -70,6 +78,9 @@ def test_a_reacting_buffer_draws_its_share_from_the_window_and_otherwise_samples
         ({"reaction": {**STORED_REACTION, "detections": [[250, 260]]}},
          "0 <= change <= env step"),
         ({"reaction": {**STORED_REACTION, "steps": 0}}, "steps must be an integer >= 1"),
+        ({"reaction": {**STORED_REACTION, "recent_fraction_after": 1.5}}, r"recent_fraction_after must be in \[0, 1\]"),
+        ({"reaction": {**STORED_REACTION, "resets": ["last", "last"]}}, "one per detection"),
+        ({"reaction": {**STORED_REACTION, "resets": ["half"]}}, "none, last or all"),
         ({"reaction": {"detections": []}}, "a reaction has the fields"),
         ({"condition": "normal", "fault_steps": 0}, "normal condition has none"),
     ],
@@ -84,6 +95,10 @@ def test_a_reacting_spec_round_trips_through_json_and_shares_plain_sacs_normal_p
     stored = json.loads(json.dumps(reacting.to_dict()))
     assert RunSpec.from_dict(stored) == reacting and reacting.matches(stored)
     assert "reaction" not in spec("sac").to_dict()  # specs without one read as before
+    assert set(STORED_REACTION) == {"detections", "steps", "recent_fraction", "source"}  # nor a lasting share or reset
+    full = spec("sac_reaction", ReplayReaction(detections=((DETECTED, CHANGE),), steps=100, recent_fraction=0.5,
+                                               source="x", recent_fraction_after=0.5, resets=("last",)))
+    assert RunSpec.from_dict(json.loads(json.dumps(full.to_dict()))) == full
     assert reacting.normal_phase_key == spec("sac").normal_phase_key
     assert reacting.run_id == "sac_reaction__actuator_damage__s0"
 
@@ -125,3 +140,58 @@ def test_the_cli_reads_the_reaction_from_a_flow_runs_json(tmp_path):
                  ["--methods", "sac", "--reaction-from", str(tmp_path)]):
         with pytest.raises(SystemExit):
             cli.main(["--out", str(tmp_path / "out"), *argv])
+
+
+def test_sacs_reset_renews_only_its_output_layers_their_targets_and_adam_moments():
+    import torch
+    from stable_baselines3 import SAC
+
+    from winflow_ros.env.gym_env import make_env
+
+    torch.set_num_threads(1)
+    model = SAC("MlpPolicy", make_env(seed=0), seed=0, device="cpu", learning_starts=10, buffer_size=1_000)
+    model.learn(total_timesteps=60)
+    before = {name: value.clone() for name, value in model.policy.state_dict().items()}
+    renewed = {id(p) for layer in output_layers(model) for p in layer.parameters()}
+    reset_output_layers(model, "last", 7)
+    after = model.policy.state_dict()
+    changed = {name for name in before if not torch.equal(before[name], after[name])}
+    heads = {"actor.mu", "actor.log_std", "critic.qf0.4", "critic.qf1.4"}
+    assert {name.rsplit(".", 1)[0] for name in changed if not name.startswith("critic_target")} == heads
+    # the target critics restart from the reset critics, as F's copy restarts from the reset F
+    assert all(torch.equal(c, t) for c, t in zip(model.critic.parameters(), model.critic_target.parameters()))
+    for optimizer in (model.actor.optimizer, model.critic.optimizer):
+        assert optimizer.state and not {id(p) for p in optimizer.state} & renewed
+    again = SAC("MlpPolicy", make_env(seed=0), seed=0, device="cpu", learning_starts=10, buffer_size=1_000)
+    again.learn(total_timesteps=60)
+    reset_output_layers(again, "last", 7)
+    assert all(torch.equal(a, b) for a, b in zip(model.policy.parameters(), again.policy.parameters()))  # seeded
+    with pytest.raises(ValueError, match="last or all"):
+        reset_output_layers(model, "none", 7)
+
+
+def test_the_replayed_reset_makes_sac_differ_from_the_share_alone_only_after_the_detection(tmp_path):
+    plain = spec("sac")
+    share_only = spec("sac_reaction", REACTION)
+    with_reset = spec("sac_reaction", ReplayReaction(detections=((DETECTED, CHANGE),), steps=100, recent_fraction=0.5,
+                                                     source="x", resets=("last",)))
+    results = [execute_chain([plain.to_dict(), reacting.to_dict()], [str(tmp_path / f"{name}a"), str(tmp_path / f"{name}b")],
+                             progress=lambda line: None)[1] for name, reacting in (("s", share_only), ("r", with_reset))]
+    share_records, reset_records = ({(r["phase"], r["phase_step"]): r["eval_mean"] for r in result["records"]}
+                                    for result in results)
+    for key in [("fault", 0), ("fault", 50)]:
+        assert reset_records[key] == share_records[key]
+    assert all(reset_records["fault", step] != share_records["fault", step] for step in (100, 150, 200))
+
+
+def test_the_cli_replays_only_reacting_detections_with_the_flows_lasting_share_and_resets(tmp_path):
+    runs = tmp_path / "flows" / "runs"
+    runs.mkdir(parents=True)
+    config = {"reaction": True, "adapt_steps": 100, "adapt_recent_fraction": 0.5, "adapt_recent_fraction_after": 0.5}
+    source = {"spec": {"normal_steps": 200, "fault_steps": 200, "flownets_config": config},
+              "detections": [{"env_step": 250, "change_step": 210, "kind": "change", "reacted": True, "flow_reset": "last"},
+                             {"env_step": 300, "change_step": 290, "kind": "change", "reacted": False, "flow_reset": "none"}]}
+    (runs / "winflownets__actuator_damage__s0.json").write_text(json.dumps(source))
+    assert cli.replayed_reaction(tmp_path / "flows", "actuator_damage", 0, 200, 200) == ReplayReaction(
+        detections=((DETECTED, CHANGE),), steps=100, recent_fraction=0.5, source="winflownets__actuator_damage__s0",
+        recent_fraction_after=0.5, resets=("last",))

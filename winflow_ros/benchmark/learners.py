@@ -20,15 +20,14 @@ import numpy as np
 import torch
 from stable_baselines3 import DDPG, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from winflow_ros.env import task
 from winflow_ros.analysis.metrics import SAMPLED_EPISODES
+from winflow_ros.benchmark.reaction import ReactingReplayBuffer, ReactionResetCallback
 from winflow_ros.benchmark.results import atomic_write_text, commit_file
 from winflow_ros.benchmark.spec import FLOWNET_METHODS, Phase, ReplayReaction, RunSpec, derived_seed
 from winflow_ros.flownets import CheckpointError, WINFlowNetsAgent, WINFlowNetsConfig, trainer
@@ -177,39 +176,6 @@ class BoundaryCallback(BaseCallback):
         return not (self._stop_at_end and self.num_timesteps >= self._phase.end)
 
 
-class ReactingReplayBuffer(ReplayBuffer):
-    """SB3's replay buffer that, while a replayed reaction is on, draws its share of every batch from the
-    transitions since the change point (uniformly from all of them otherwise, exactly as ReplayBuffer does).
-
-    The env step is the number of stored transitions (one env, a buffer that never fills), so the
-    transition of env step k sits at index k - 1 and those after change step c are indices c and up.
-    """
-
-    reaction: ReplayReaction
-
-    @classmethod
-    def from_buffer(cls, buffer: ReplayBuffer, reaction: ReplayReaction) -> ReactingReplayBuffer:
-        """A copy of a plain SB3 replay buffer (its transitions and position) that reacts."""
-        if buffer.full or buffer.optimize_memory_usage or buffer.n_envs != 1:
-            raise ValueError("a reacting replay buffer needs one env, no memory optimisation and a buffer that never fills")
-        reacting = cls(buffer.buffer_size, buffer.observation_space, buffer.action_space, buffer.device,
-                       n_envs=1, handle_timeout_termination=buffer.handle_timeout_termination)
-        for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
-            setattr(reacting, name, getattr(buffer, name).copy())
-        reacting.pos = buffer.pos
-        reacting.reaction = reaction
-        return reacting
-
-    def sample(self, batch_size: int, env: Any = None) -> ReplayBufferSamples:
-        start = self.reaction.window_start(self.pos)
-        if start is None:
-            return super().sample(batch_size, env=env)
-        recent = int(round(self.reaction.recent_fraction * batch_size))
-        indices = np.concatenate([np.random.randint(start, self.pos, size=recent),
-                                  np.random.randint(0, self.pos, size=batch_size - recent)])
-        return self._get_samples(indices, env=env)
-
-
 class SB3Learner:
     """An SB3 model with SB3's default hyperparameters on the training env.
 
@@ -263,7 +229,11 @@ class SB3Learner:
             phase, eval_every, on_boundary, stop_at_end=not isinstance(self.model, OffPolicyAlgorithm),
             on_episode=on_episode,
         )
-        self.model.learn(total_timesteps=phase.end - self.env_steps, reset_num_timesteps=False, callback=callback)
+        callbacks: list[BaseCallback] = [callback]
+        if reaction is not None and phase.name == "fault":
+            callbacks.append(ReactionResetCallback(reaction, lambda step: derived_seed(self._spec.seed, step)))
+        self.model.learn(total_timesteps=phase.end - self.env_steps, reset_num_timesteps=False,
+                         callback=CallbackList(callbacks))
         if callback.pending is not None:
             on_boundary(callback.pending)
 

@@ -49,16 +49,25 @@ class Phase:
 
 @dataclass(frozen=True)
 class ReplayReaction:
-    """A flow run's reaction, replayed by a learner without a detector: from each detection's env step on,
-    for `steps` env steps, `recent_fraction` of every batch comes from the transitions since its change point."""
+    """A flow run's reaction, replayed by a learner without a detector: from each reacting detection's env step
+    on, for `steps` env steps, `recent_fraction` of every batch comes from the transitions since its change
+    point, then `recent_fraction_after` until the next detection; where the flow run re-initialised F's output
+    layer (`resets`), the learner's output layers are re-initialised at that detection."""
 
     detections: tuple[tuple[int, int], ...]  # (env step of the detection, its estimated change step), in order
     steps: int               # the flow run's adapt_steps
     recent_fraction: float   # its adapt_recent_fraction
     source: str              # the flow run's run_id
+    recent_fraction_after: float = 0.0  # its adapt_recent_fraction_after (0: uniform after a reaction, as before it existed)
+    resets: tuple[str, ...] = ()        # per detection, its flow_reset (none, last, all); (): none
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "detections", tuple(tuple(pair) for pair in self.detections))
+        # no reset at any detection reads as none at all, as a reaction stored before resets existed
+        object.__setattr__(self, "resets", tuple(self.resets) if set(self.resets) - {"none"} else ())
+        if self.resets and (len(self.resets) != len(self.detections)
+                            or not set(self.resets) <= {"none", "last", "all"}):
+            raise ValueError(f"a reaction's resets are none, last or all, one per detection, got {self.resets!r}")
         for pair in self.detections:
             if len(pair) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in pair) \
                     or not 0 <= pair[1] <= pair[0]:
@@ -68,17 +77,26 @@ class ReplayReaction:
             raise ValueError("a reaction's detections must be in env-step order")
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
             raise ValueError(f"a reaction's steps must be an integer >= 1, got {self.steps!r}")
-        if not (isinstance(self.recent_fraction, (int, float)) and 0.0 <= self.recent_fraction <= 1.0):
-            raise ValueError(f"a reaction's recent_fraction must be in [0, 1], got {self.recent_fraction!r}")
+        for name in ("recent_fraction", "recent_fraction_after"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+                raise ValueError(f"a reaction's {name} must be in [0, 1], got {value!r}")
 
-    def window_start(self, env_step: int) -> int | None:
-        """Where the recent window starts for an update after env_step steps (the change point of the latest
-        detection at most `steps` env steps before it), None while not reacting: the reaction covers the
-        updates after env steps detected + 1 ... detected + steps."""
+    def window(self, env_step: int) -> tuple[int, float] | None:
+        """(where the recent window starts, the share of a batch drawn from it) for an update after env_step
+        steps: the latest detection's change point, at recent_fraction for the updates after env steps
+        detected + 1 ... detected + steps and at recent_fraction_after from then on; None before any
+        detection and where that share is 0."""
         for detected, change in reversed(self.detections):
             if detected < env_step:
-                return change if env_step <= detected + self.steps else None
+                share = self.recent_fraction if env_step <= detected + self.steps else self.recent_fraction_after
+                return (change, share) if share > 0.0 else None
         return None
+
+    @property
+    def reset_steps(self) -> dict[int, str]:
+        """{env step of a detection: what of F the flow run re-initialised there} where it did."""
+        return {detected: reset for (detected, _), reset in zip(self.detections, self.resets) if reset != "none"}
 
 
 @dataclass(frozen=True)
@@ -101,7 +119,8 @@ class RunSpec:
             try:
                 object.__setattr__(self, "reaction", ReplayReaction(**self.reaction))
             except TypeError as error:
-                raise ValueError(f"a reaction has the fields detections, steps, recent_fraction, source: {error}") from None
+                raise ValueError(f"a reaction has the fields detections, steps, recent_fraction, source (and "
+                                 f"recent_fraction_after, resets): {error}") from None
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; valid methods: {', '.join(METHODS)}")
         if self.condition not in CONDITIONS:
@@ -178,10 +197,15 @@ class RunSpec:
         return normal, Phase("fault", CONDITION_FAULTS[self.condition], self.normal_steps, self.total_steps)
 
     def to_dict(self) -> dict[str, Any]:
-        """The spec as JSON holds it (no `reaction` key where there is none, as in specs stored before it existed)."""
+        """The spec as JSON holds it: no `reaction` key where there is none, and no lasting share or resets in a
+        reaction without them, as in specs stored before those existed."""
         values = json.loads(json.dumps(dataclasses.asdict(self)))
         if values["reaction"] is None:
             del values["reaction"]
+        else:
+            for name, before in (("recent_fraction_after", 0.0), ("resets", [])):
+                if values["reaction"][name] == before:
+                    del values["reaction"][name]
         return values
 
     def matches(self, stored: Any) -> bool:
