@@ -7,6 +7,7 @@ run re-initialised F's output layer, SAC's output layers re-initialised at the s
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -86,7 +87,7 @@ class ReactionResetCallback(BaseCallback):
     exactly d transitions stored and trained on. Seeded by (seed, d) through `seed_of`.
     """
 
-    def __init__(self, reaction: ReplayReaction, seed_of: Any) -> None:
+    def __init__(self, reaction: ReplayReaction, seed_of: Callable[[int], int]) -> None:
         super().__init__()
         self._resets = reaction.reset_steps
         self._seed_of = seed_of
