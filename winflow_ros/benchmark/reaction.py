@@ -17,6 +17,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from winflow_ros.benchmark.spec import ReplayReaction
+from winflow_ros.flownets.flow_update import reinitialise
 
 
 class ReactingReplayBuffer(ReplayBuffer):
@@ -68,15 +69,8 @@ def reset_output_layers(model: Any, layers: str, seed: int) -> None:
         chosen = [m for net in (model.actor, model.critic) for m in net.modules() if isinstance(m, torch.nn.Linear)]
     else:
         raise ValueError(f"layers to re-initialise: last or all, got {layers!r}")
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        for layer in chosen:
-            layer.reset_parameters()
+    reinitialise(chosen, [model.actor.optimizer, model.critic.optimizer], seed)
     model.critic_target.load_state_dict(model.critic.state_dict())
-    renewed = {id(parameter) for layer in chosen for parameter in layer.parameters()}
-    for optimizer in (model.actor.optimizer, model.critic.optimizer):
-        for parameter in [p for p in optimizer.state if id(p) in renewed]:
-            del optimizer.state[parameter]
 
 
 class ReactionResetCallback(BaseCallback):

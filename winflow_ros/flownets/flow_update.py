@@ -43,6 +43,20 @@ def _norm(group: list[torch.nn.Parameter]) -> float:
     return float(torch.sqrt(sum((parameter.detach() ** 2).sum() for parameter in group)))
 
 
+def reinitialise(modules: list[torch.nn.Module], optimizers: list[torch.optim.Optimizer], seed: int) -> None:
+    """Re-initialise modules as at construction from `seed` (the global RNG left as it was) and drop the
+    optimizers' moments of their weights, so the new weights start Adam afresh. Shared by F's reset and
+    the benchmark's replay of it on SAC."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        for module in modules:
+            module.reset_parameters()
+    renewed = {id(parameter) for module in modules for parameter in module.parameters()}
+    for optimizer in optimizers:
+        for parameter in [parameter for parameter in optimizer.state if id(parameter) in renewed]:
+            del optimizer.state[parameter]
+
+
 class FlowUpdate:
     """F, its Polyak copy (exp_return's outflow side, never trained by gradient), F's optimiser and,
     with an average rate, the average of F's weights that greedy actions take."""
@@ -130,13 +144,7 @@ class FlowUpdate:
             modules = [module.body[-1] for module in self.flow.modules() if isinstance(module, FlowNetwork)]
         else:
             modules = [module for module in self.flow.modules() if isinstance(module, (torch.nn.Linear, torch.nn.LayerNorm))]
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            for module in modules:
-                module.reset_parameters()
-        reset = {id(parameter) for module in modules for parameter in module.parameters()}
-        for parameter in [parameter for parameter in self.optimizer.state if id(parameter) in reset]:
-            del self.optimizer.state[parameter]
+        reinitialise(modules, [self.optimizer], seed)
         for copy_of_flow in (self.target_flow, self.average_flow):
             if copy_of_flow is not None:
                 copy_of_flow.load_state_dict(self.flow.state_dict())
