@@ -4,8 +4,9 @@ Run from the repository root:
   .venv/bin/python bench/bench_adaptation.py --seeds 0 1 --normal-steps 15000 --fault-steps 10000 \
       --config off:reaction=false --config react: --repair-steps 3000 --jobs 2 --out /tmp/adapt.json
 
-Each seed trains the default config (config/winflownets.yaml) on the intact arm for --normal-steps
-(once, cached in --cache), then each --config (changes of runtime fields, applied at the switch) keeps
+Each seed trains the default config (config/winflownets.yaml, with the changes of --normal-config) on the
+intact arm for --normal-steps (once, cached in --cache, evaluated on the intact arm every --eval-every
+steps), then each --config (changes of runtime fields, applied at the switch) keeps
 training that agent under each fault for --fault-steps, evaluated on the benchmark's 10 evaluation
 episodes under the fault every --eval-every steps, and with --repair-steps the fault is then set back
 to none. Printed: final return (mean of the last 3 evaluations), the detections with their delay from
@@ -31,11 +32,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_learning import default_config, paired_difference, parse_config  # noqa: E402
+from bench_learning import default_config, paired_difference, parse_changes, parse_config  # noqa: E402
 from winflow_ros.env import task  # noqa: E402
 from winflow_ros.analysis import metrics  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
-from winflow_ros.benchmark.spec import DEFAULT_EVAL_SEED, derived_seed  # noqa: E402
+from winflow_ros.benchmark.spec import CONDITION_FAULTS, DEFAULT_EVAL_SEED, derived_seed  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
 from winflow_ros.env.gym_env import make_env  # noqa: E402
@@ -43,24 +44,40 @@ from winflow_ros.env.gym_env import make_env  # noqa: E402
 EVAL_EPISODES = 10
 
 
-def normal_phase(job: tuple[dict[str, Any], int, int, str]) -> dict[str, Any]:
-    """Train the default agent of one seed on the intact arm and save it (reused when already saved)."""
-    base, seed, steps, cache = job
+def normal_phase_path(cache: str, seed: int, steps: int, normal_changes: dict[str, Any]) -> Path:
+    """Where a seed's normal-phase agent is cached: its --normal-config changes are part of the name, so a
+    cache folder can hold phases of several base configs and never hands one out for another."""
+    suffix = "".join(f"_{key}={value}" for key, value in sorted(normal_changes.items()))
+    return Path(cache) / f"normal_s{seed}_{steps}{suffix}.ckpt"
+
+
+def normal_phase(job: tuple[dict[str, Any], dict[str, Any], int, int, int, str]) -> dict[str, Any]:
+    """Train the base agent of one seed on the intact arm and save it with its learning curve (reused when saved).
+
+    The curve is a sidecar JSON; phases cached before it was recorded have none (curve None)."""
+    base, normal_changes, seed, steps, eval_every, cache = job
     torch.set_num_threads(1)
-    path = Path(cache) / f"normal_s{seed}_{steps}.ckpt"
+    path = normal_phase_path(cache, seed, steps, normal_changes)
+    curve_path = path.with_suffix(".json")
     if path.exists():
         agent = WINFlowNetsAgent.load(path)
-        return {"seed": seed, "path": str(path), "false_alarms": len(agent.detections), "seconds": 0.0}
+        curve = json.loads(curve_path.read_text())["curve"] if curve_path.exists() else None
+        return {"seed": seed, "path": str(path), "false_alarms": len(agent.detections), "seconds": 0.0, "curve": curve}
     started = time.perf_counter()
     agent = WINFlowNetsAgent(WINFlowNetsConfig.from_dict({**base, "seed": seed}), task.OBSERVATION_SIZE, task.ACTION_SIZE)
-    env = make_env(seed=seed)
+    env, eval_env, curve, next_eval = make_env(seed=seed), make_env(), [], eval_every
     while agent.env_steps < steps:
-        run_episode(env, agent)
+        run_episode(env, agent)  # evaluation draws from a stream of its own: the training run is the same without it
+        if agent.env_steps >= next_eval:
+            curve.append((agent.env_steps, evaluate(eval_env, agent, EVAL_EPISODES, DEFAULT_EVAL_SEED)[0]))
+            next_eval += eval_every
     path.parent.mkdir(parents=True, exist_ok=True)
     agent.save(path)
+    curve_path.write_text(json.dumps({"curve": curve}))
     seconds = time.perf_counter() - started
-    print(f"  normal phase seed {seed}: {agent.env_steps} steps, {len(agent.detections)} detection(s) ({seconds:.0f} s)", flush=True)
-    return {"seed": seed, "path": str(path), "false_alarms": len(agent.detections), "seconds": seconds}
+    print(f"  normal phase seed {seed}: {agent.env_steps} steps, evals {[round(m, 2) for _, m in curve[-3:]]}, "
+          f"{len(agent.detections)} detection(s) ({seconds:.0f} s)", flush=True)
+    return {"seed": seed, "path": str(path), "false_alarms": len(agent.detections), "seconds": seconds, "curve": curve}
 
 
 def fault_phase(job: tuple[str, dict[str, Any], int, str, str, int, int, int]) -> dict[str, Any]:
@@ -170,7 +187,11 @@ def main() -> None:
     parser.add_argument("--fault-steps", type=int, default=10_000)
     parser.add_argument("--repair-steps", type=int, default=0, help="env steps on the repaired arm after the fault phase")
     parser.add_argument("--eval-every", type=int, default=1_000)
-    parser.add_argument("--faults", nargs="+", default=["actuator_damage", "reduced_rom"])
+    parser.add_argument("--faults", nargs="+", default=["actuator_damage", "reduced_rom"],
+                        choices=list(CONDITION_FAULTS.values()), help="none: the intact arm trained on")
+    parser.add_argument("--normal-config", default="",
+                        help="field=value,...: changes to config/winflownets.yaml for the normal phases; every --config "
+                             "starts from them")
     parser.add_argument("--config", action="append", help="name:field=value,... (runtime fields, set at the switch)")
     parser.add_argument("--sac", action="store_true", help="also SB3 SAC trained from scratch under each fault")
     parser.add_argument("--sac-seeds", type=int, nargs="+", default=None, help="seeds of the SAC runs (default: --seeds)")
@@ -194,19 +215,23 @@ def main() -> None:
     if args.references_only and not (args.sac or args.fresh or args.sac_transfer):
         parser.error("--references-only needs --sac, --fresh or --sac-transfer")
     torch.set_num_threads(1)
-    base = default_config().to_dict()  # read once: a config file edited during the run changes nothing
-    configs = [(name, config.to_dict()) for name, config in map(parse_config, args.config or ["default:"])]
+    normal_changes = parse_changes(args.normal_config)
+    base_config = default_config().replace(**normal_changes)  # read once: a config file edited later changes nothing
+    base = base_config.to_dict()
+    configs = [(name, config.to_dict()) for name, config in
+               (parse_config(spec, base_config) for spec in args.config or ["default:"])]
     print(f"adaptation probe: {args.normal_steps} normal + {args.fault_steps} fault (+ {args.repair_steps} repaired) "
           f"env steps, seeds {args.seeds}, evaluation every {args.eval_every} steps on {EVAL_EPISODES} fixed episodes")
     zero_torque = {}
     for fault in args.faults:
-        levels = reference_levels(fault, DEFAULT_EVAL_SEED, EVAL_EPISODES)
+        condition = next(name for name, effect in CONDITION_FAULTS.items() if effect == fault)  # none: the intact arm
+        levels = reference_levels(condition, DEFAULT_EVAL_SEED, EVAL_EPISODES)
         zero_torque[fault] = levels["zero torque"]
         print(f"  {fault}: zero torque {levels['zero torque']:.2f}, uniform random {levels['uniform random']:.2f}")
     if args.from_json:
         normals, runs = merge_saved([json.loads(Path(path).read_text()) for path in args.from_json])
     else:
-        normals, runs = run_all(args, base, configs)
+        normals, runs = run_all(args, base, normal_changes, configs)
     if args.final_at is not None:
         runs = [up_to(run, args.final_at) for run in runs]
     print(f"false alarms in the normal phases: {sum(n['false_alarms'] for n in normals)} over "
@@ -234,14 +259,16 @@ def merge_saved(saved: list[dict[str, Any]]) -> tuple[list, list]:
     return list(normals.values()), list(runs.values())
 
 
-def run_all(args: argparse.Namespace, base: dict[str, Any], configs: list[tuple[str, dict[str, Any]]]) -> tuple[list, list]:
+def run_all(args: argparse.Namespace, base: dict[str, Any], normal_changes: dict[str, Any],
+            configs: list[tuple[str, dict[str, Any]]]) -> tuple[list, list]:
     """Every run of the probe on a pool of args.jobs processes; each finished run is written to args.out at once."""
     pool = multiprocessing.get_context("spawn").Pool(args.jobs)
     sac_seeds = args.seeds if args.sac_seeds is None else args.sac_seeds
     sac_normals = ([pool.apply_async(sac_normal_phase, ((seed, args.normal_steps, args.cache),)) for seed in sac_seeds]
                    if args.sac_transfer else [])
     normals = ([] if args.references_only else
-               pool.map(normal_phase, [(base, seed, args.normal_steps, args.cache) for seed in args.seeds], chunksize=1))
+               pool.map(normal_phase, [(base, normal_changes, seed, args.normal_steps, args.eval_every, args.cache)
+                                       for seed in args.seeds], chunksize=1))
     jobs = [(name, changes, normal["seed"], fault, normal["path"], args.fault_steps, args.repair_steps, args.eval_every)
             for fault in args.faults for normal in normals for name, changes in configs]  # one fault's runs first
     fresh_jobs = [(seed, fault, args.fault_steps, args.eval_every) for seed in args.seeds for fault in args.faults]
@@ -256,7 +283,8 @@ def run_all(args: argparse.Namespace, base: dict[str, Any], configs: list[tuple[
     for result in pending:  # each finished run is written at once: a stopped sweep keeps what it did
         runs.append(result.get())
         if args.out:
-            Path(args.out).write_text(json.dumps({"normals": normals, "runs": runs}, indent=1))
+            Path(args.out).write_text(json.dumps({"normal_config": normal_changes, "normals": normals, "runs": runs},
+                                                 indent=1))
     pool.close()
     return normals, runs
 

@@ -93,11 +93,16 @@ def parse_value(text: str) -> Any:
     return text
 
 
-def parse_config(spec: str) -> tuple[str, WINFlowNetsConfig]:
-    """'name:field=value,field=value' -> (name, default config with those changes)."""
+def parse_changes(text: str) -> dict[str, Any]:
+    """'field=value,field=value' -> {field: value}."""
+    pairs = [item.split("=", 1) for item in text.split(",") if item]
+    return {key: parse_value(value) for key, value in pairs}
+
+
+def parse_config(spec: str, base: WINFlowNetsConfig | None = None) -> tuple[str, WINFlowNetsConfig]:
+    """'name:field=value,field=value' -> (name, base config (default: config/winflownets.yaml) with those changes)."""
     name, _, changes = spec.partition(":")
-    pairs = [item.split("=", 1) for item in changes.split(",") if item]
-    return name, default_config().replace(**{key: parse_value(value) for key, value in pairs})
+    return name, (default_config() if base is None else base).replace(**parse_changes(changes))
 
 
 # ------------------------------------------------------------------------------------ throughput

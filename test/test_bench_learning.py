@@ -187,3 +187,28 @@ def test_coverage_keeps_old_states_inside_the_reduced_range_and_drops_those_far_
     assert abs(beyond - (1 - 1.5 / np.pi)) < 0.02
     shares = {low: share for low, _, _, share in rows}
     assert min(shares[0.0], shares[1.0]) > 0.8 and shares[2.2] < 0.05, shares
+
+
+def test_adaptation_probe_caches_each_base_config_apart_with_its_curve_and_goes_on_on_the_intact_arm(tmp_path):
+    """--normal-config trains the changed config into a cache file of its own, with its learning curve; every
+    --config starts from it; `--faults none` keeps training the agent on the intact arm."""
+    from winflow_ros.flownets import WINFlowNetsAgent
+
+    module = _bench_module("bench_adaptation")
+    assert module.normal_phase_path("C", 1, 500, {}).name == "normal_s1_500.ckpt"  # the default's name, as before
+    cache, out = tmp_path / "cache", tmp_path / "runs.json"
+    result = subprocess.run(
+        [sys.executable, str(REPO / "bench" / "bench_adaptation.py"), "--seeds", "0", "--normal-steps", "300",
+         "--fault-steps", "100", "--eval-every", "100", "--faults", "none", "--normal-config", "discount=0.95",
+         "--config", "base:", "--config", "g90:discount=0.9", "--cache", str(cache), "--out", str(out)],
+        env=dict(os.environ), capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    saved = json.loads(out.read_text())
+    assert saved["normal_config"] == {"discount": 0.95}
+    assert [step for step, _ in saved["normals"][0]["curve"]] == [100, 200, 300]
+    assert WINFlowNetsAgent.load(cache / "normal_s0_300_discount=0.95.ckpt").config.discount == 0.95
+    assert sorted((run["name"], run["fault"], len(run["curve"])) for run in saved["runs"]) == [
+        ("base", "none", 2), ("g90", "none", 2)]
+    # each config's changes are printed against the base: the base config itself has none
+    assert "| {}" in result.stdout and "| {'discount': 0.9}" in result.stdout
+    assert "none: zero torque" in result.stdout
