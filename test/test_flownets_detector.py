@@ -154,6 +154,9 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
     monitor.detections[-1]["changed_share"], Config.adapt_share_follows_change = 0.4, True
     assert monitor.plan(Config, records[1]["env_step"] + 2_000, buffer_size=10_000).recent_fraction == 0.25 * 0.4
     assert monitor.plan(Config, records[1]["env_step"] + 100, buffer_size=10_000).recent_fraction == 0.5
+    # A later detection that started no reaction leaves the lasting share to the one that did.
+    monitor.detections.append({**records[1], "changed_share": 0.02, "reacted": False})
+    assert monitor.plan(Config, records[1]["env_step"] + 2_000, buffer_size=10_000).recent_fraction == 0.25 * 0.4
     Config.reaction = False
     assert monitor.plan(Config, records[1]["env_step"] + 100, buffer_size=10_000).recent_window == 0
 

@@ -263,8 +263,11 @@ class FaultMonitor:
 
     @property
     def changed(self) -> float:
-        """The last detection's changed_share: how much of the older data it made wrong (1 where not measured)."""
-        return float(self.detections[-1].get("changed_share", 1.0)) if self.detections else 1.0
+        """The changed_share of the last detection that was reacted to (the reaction's lasting share follows it): how
+        much of the older data it made wrong (1 where not measured or none). A detection that started no reaction
+        (record["reacted"] False) left the reaction and its change point as they were, so it leaves this too."""
+        reacted = [record for record in self.detections if record.get("reacted", True)]
+        return float(reacted[-1].get("changed_share", 1.0)) if reacted else 1.0
 
     @staticmethod
     def _frozen_copy(retrieval: RetrievalNetwork) -> RetrievalNetwork:
