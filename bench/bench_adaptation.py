@@ -19,6 +19,7 @@ on the same evaluation episodes. docs/learning.md ("Adapting to faults") has the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -49,6 +50,29 @@ def normal_phase_path(cache: str, seed: int, steps: int, normal_changes: dict[st
     cache folder can hold phases of several base configs and never hands one out for another."""
     suffix = "".join(f"_{key}={value}" for key, value in sorted(normal_changes.items()))
     return Path(cache) / f"normal_s{seed}_{steps}{suffix}.ckpt"
+
+
+# Fields of config/winflownets.yaml's fault section: detection and reaction, which change nothing in a phase without a detection.
+FAULT_FIELDS = frozenset(field.name for field in dataclasses.fields(WINFlowNetsConfig)
+                         if field.metadata["section"].startswith("fault detection"))
+
+
+def cached_config_differences(agent: WINFlowNetsAgent, wanted: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """{field: (cached, wanted)} where a cached normal-phase agent was trained with another config than asked for;
+    the fault section's fields count only where the phase had a detection (else they did nothing in it)."""
+    cached = agent.config.to_dict()
+    ignored = FAULT_FIELDS if not agent.detections else frozenset()
+    return {key: (cached.get(key), value) for key, value in wanted.items()
+            if key not in ignored and cached.get(key) != value}
+
+
+def check_cached_normal_phases(base: dict[str, Any], normal_changes: dict[str, Any], args: argparse.Namespace) -> None:
+    """Refuse a cached normal phase trained with other settings (e.g. one cached before the default changed)."""
+    for seed in args.seeds:
+        path = normal_phase_path(args.cache, seed, args.normal_steps, normal_changes)
+        if path.exists() and (differences := cached_config_differences(WINFlowNetsAgent.load(path), {**base, "seed": seed})):
+            raise SystemExit(f"{path} was trained with other settings than asked for ({{field: (cached, asked)}}: "
+                             f"{differences}): use another --cache or --normal-config")
 
 
 def normal_phase(job: tuple[dict[str, Any], dict[str, Any], int, int, int, str]) -> dict[str, Any]:
@@ -262,6 +286,8 @@ def merge_saved(saved: list[dict[str, Any]]) -> tuple[list, list]:
 def run_all(args: argparse.Namespace, base: dict[str, Any], normal_changes: dict[str, Any],
             configs: list[tuple[str, dict[str, Any]]]) -> tuple[list, list]:
     """Every run of the probe on a pool of args.jobs processes; each finished run is written to args.out at once."""
+    if not args.references_only:
+        check_cached_normal_phases(base, normal_changes, args)
     pool = multiprocessing.get_context("spawn").Pool(args.jobs)
     sac_seeds = args.seeds if args.sac_seeds is None else args.sac_seeds
     sac_normals = ([pool.apply_async(sac_normal_phase, ((seed, args.normal_steps, args.cache),)) for seed in sac_seeds]

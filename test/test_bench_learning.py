@@ -212,3 +212,10 @@ def test_adaptation_probe_caches_each_base_config_apart_with_its_curve_and_goes_
     # each config's changes are printed against the base: the base config itself has none
     assert "| {}" in result.stdout and "| {'discount': 0.9}" in result.stdout
     assert "none: zero torque" in result.stdout
+    # A cached phase of other settings under the asked-for name (as after a change of the default) is refused.
+    (cache / "normal_s0_300_discount=0.95.ckpt").rename(cache / "normal_s0_300.ckpt")
+    refused = subprocess.run(
+        [sys.executable, str(REPO / "bench" / "bench_adaptation.py"), "--seeds", "0", "--normal-steps", "300",
+         "--fault-steps", "100", "--faults", "none", "--cache", str(cache)],
+        env=dict(os.environ), capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 1 and "'discount': (0.95, 0.99)" in refused.stderr, refused.stderr
