@@ -14,7 +14,8 @@ the switch (and from the repair) with the share of transitions the first one fou
 every evaluation after the switch and the mean change from one evaluation to the next (its swing), false
 alarms of the normal phase, paired differences against the
 first config with a 95 % bootstrap CI, and zero torque and a fresh SB3 SAC (--sac) under each fault
-on the same evaluation episodes. docs/learning.md ("Adapting to faults") has the commands and figures.
+on the same evaluation episodes. --sac-transfer: SAC trained on the intact arm first; --sac-reaction RUNS.json:
+that SAC replaying the flows' reaction at the detections of a saved flow run (issue 18's honesty row). docs/learning.md ("Adapting to faults") has the commands and figures.
 """
 from __future__ import annotations
 
@@ -37,12 +38,13 @@ from bench_learning import default_config, paired_difference, parse_changes, par
 from winflow_ros.env import task  # noqa: E402
 from winflow_ros.analysis import metrics  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
-from winflow_ros.benchmark.spec import CONDITION_FAULTS, DEFAULT_EVAL_SEED, derived_seed  # noqa: E402
+from winflow_ros.benchmark.spec import CONDITION_FAULTS, DEFAULT_EVAL_SEED, ReplayReaction, derived_seed  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
 from winflow_ros.env.gym_env import make_env  # noqa: E402
 
 EVAL_EPISODES = 10
+SAC_REACTION = "SAC + the flows' reaction"
 
 
 def normal_phase_path(cache: str, seed: int, steps: int, normal_changes: dict[str, Any]) -> Path:
@@ -172,7 +174,8 @@ def sac_normal_phase(job: tuple[int, int, str]) -> dict[str, Any]:
     torch.set_num_threads(1)
     path = Path(cache) / f"sac_normal_s{seed}_{steps}"
     if not (path / "replay.pkl").exists():
-        model = SAC("MlpPolicy", make_env(seed=seed), seed=seed, device="cpu", buffer_size=2 * steps)
+        # room for a fault phase of up to twice the normal phase: a reacting buffer must never fill
+        model = SAC("MlpPolicy", make_env(seed=seed), seed=seed, device="cpu", buffer_size=3 * steps + 1)
         model.learn(total_timesteps=steps)
         path.mkdir(parents=True, exist_ok=True)
         model.save(path / "model.zip")
@@ -181,23 +184,50 @@ def sac_normal_phase(job: tuple[int, int, str]) -> dict[str, Any]:
     return {"seed": seed, "path": str(path)}
 
 
-def sac_fault_phase(job: tuple[int, str, str, int, int]) -> dict[str, Any]:
-    """A seed's SAC from the end of its normal phase (networks and replay buffer) kept training under the fault."""
+def sac_fault_phase(job: tuple[int, str, str, int, int, ReplayReaction | None]) -> dict[str, Any]:
+    """A seed's SAC from the end of its normal phase (networks and replay buffer) kept training under the fault;
+    with a reaction, the flows' reaction replayed at a flow run's detections (benchmark/reaction.py: the share of
+    every batch since the change point, and SAC's output layers re-initialised where the flows reset F's)."""
     from stable_baselines3 import SAC
 
     from winflow_ros.benchmark.learners import SB3Policy
+    from winflow_ros.benchmark.reaction import ReactingReplayBuffer, ReactionResetCallback
 
-    seed, fault, path, steps, eval_every = job
+    seed, fault, path, steps, eval_every, reaction = job
     torch.set_num_threads(1)
     model = SAC.load(Path(path) / "model.zip", env=make_env(fault=fault, seed=derived_seed(seed, 1)), device="cpu")
     model.load_replay_buffer(Path(path) / "replay.pkl")
+    if model.replay_buffer.pos + steps >= model.replay_buffer.buffer_size:
+        raise ValueError(f"{path}: a buffer of {model.replay_buffer.buffer_size} has no room for {steps} more steps")
+    model.set_random_seed(derived_seed(seed, model.num_timesteps))  # the same stream with and without the reaction
+    callback = None
+    if reaction is not None:
+        model.replay_buffer = ReactingReplayBuffer.from_buffer(model.replay_buffer, reaction)
+        callback = ReactionResetCallback(reaction, lambda step: derived_seed(seed, step))
+    name = "transferred SAC" if reaction is None else SAC_REACTION
     eval_env = make_env(fault=fault)
     curve = [(0, evaluate(eval_env, SB3Policy(model), EVAL_EPISODES, DEFAULT_EVAL_SEED)[0])]
     for done in range(eval_every, steps + 1, eval_every):
-        model.learn(total_timesteps=eval_every, reset_num_timesteps=False)
+        model.learn(total_timesteps=eval_every, reset_num_timesteps=False, callback=callback)
         curve.append((done, evaluate(eval_env, SB3Policy(model), EVAL_EPISODES, DEFAULT_EVAL_SEED)[0]))
-    print(f"  transferred SAC {fault} seed {seed}: evals {[round(m, 2) for _, m in curve[-3:]]}", flush=True)
-    return {"name": "transferred SAC", "fault": fault, "seed": seed, "curve": curve}
+    print(f"  {name} {fault} seed {seed}: evals {[round(m, 2) for _, m in curve[-3:]]}", flush=True)
+    return {"name": name, "fault": fault, "seed": seed, "curve": curve}
+
+
+def replayed_reaction(run: dict[str, Any], values: dict[str, Any]) -> ReplayReaction:
+    """The reaction of a saved flow run (a --out file's), for SAC to replay: its detections under the fault
+    that reacted, with the reaction settings `values` of the run's config."""
+    if not values["reaction"] or values["adapt_steps"] < 1:
+        raise SystemExit(f"--sac-reaction: {run['name']} does not react (reaction, adapt_steps: "
+                         f"{values['reaction']}, {values['adapt_steps']})")
+    reacting = [d for d in run["detections"] if 0 < d["after_switch"] <= run["repair_step"] and d.get("reacted", True)]
+    return ReplayReaction(
+        detections=tuple((int(d["env_step"]), int(d["change_step"])) for d in reacting),
+        steps=int(values["adapt_steps"]), recent_fraction=float(values["adapt_recent_fraction"]),
+        source=f"{run['name']} {run['fault']} seed {run['seed']}",
+        recent_fraction_after=float(values["adapt_recent_fraction_after"]),
+        resets=tuple(str(d.get("flow_reset", "none")) for d in reacting),
+    )
 
 
 def final(run: dict[str, Any]) -> float:
@@ -222,8 +252,12 @@ def main() -> None:
     parser.add_argument("--fresh", action="store_true", help="also the default WINFlowNets from scratch under each fault")
     parser.add_argument("--sac-transfer", action="store_true",
                         help="also SB3 SAC trained on the intact arm for --normal-steps, then under each fault")
+    parser.add_argument("--sac-reaction", default=None, metavar="RUNS.json",
+                        help="also SAC as --sac-transfer (the same normal phase), replaying under each fault the "
+                             "reaction of the saved run (an --out file) of the first --config at its detections")
     parser.add_argument("--references-only", action="store_true",
-                        help="only the reference runs asked for (--sac, --fresh, --sac-transfer): no flow normal phase "
+                        help="only the reference runs asked for (--sac, --fresh, --sac-transfer, --sac-reaction): no "
+                             "flow normal phase "
                              "and no --config run (merge with a probe's --out by --from-json)")
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--cache", default="/tmp/winflow_adaptation_cache", help="folder of the normal-phase agents")
@@ -236,8 +270,8 @@ def main() -> None:
                         help="print the tables of saved --out files instead of running (several: their runs merged, "
                              "the normal phases counted once per seed)")
     args = parser.parse_args()
-    if args.references_only and not (args.sac or args.fresh or args.sac_transfer):
-        parser.error("--references-only needs --sac, --fresh or --sac-transfer")
+    if args.references_only and not (args.sac or args.fresh or args.sac_transfer or args.sac_reaction):
+        parser.error("--references-only needs --sac, --fresh, --sac-transfer or --sac-reaction")
     torch.set_num_threads(1)
     normal_changes = parse_changes(args.normal_config)
     base_config = default_config().replace(**normal_changes)  # read once: a config file edited later changes nothing
@@ -283,6 +317,21 @@ def merge_saved(saved: list[dict[str, Any]]) -> tuple[list, list]:
     return list(normals.values()), list(runs.values())
 
 
+def replayed_reactions(args: argparse.Namespace, config: tuple[str, dict[str, Any]]) -> dict[tuple[str, int], ReplayReaction]:
+    """{(fault, seed): the reaction SAC replays}: from --sac-reaction's runs of the first --config (its name and
+    settings), refused before anything trains where a (fault, seed) has no run or the run is shorter."""
+    name, values = config
+    saved = {(run["fault"], run["seed"]): run for run in json.loads(Path(args.sac_reaction).read_text())["runs"]
+             if run["name"] == name}
+    sac_seeds = args.seeds if args.sac_seeds is None else args.sac_seeds
+    missing = [key for key in ((fault, seed) for fault in args.faults for seed in sac_seeds)
+               if key not in saved or saved[key]["repair_step"] < args.fault_steps]
+    if missing:
+        raise SystemExit(f"--sac-reaction: {args.sac_reaction} has no run of {name!r} of {args.fault_steps} fault "
+                         f"steps for (fault, seed) {missing}")
+    return {key: replayed_reaction(saved[key], values) for key in ((f, s) for f in args.faults for s in sac_seeds)}
+
+
 def run_all(args: argparse.Namespace, base: dict[str, Any], normal_changes: dict[str, Any],
             configs: list[tuple[str, dict[str, Any]]]) -> tuple[list, list]:
     """Every run of the probe on a pool of args.jobs processes; each finished run is written to args.out at once."""
@@ -290,8 +339,9 @@ def run_all(args: argparse.Namespace, base: dict[str, Any], normal_changes: dict
         check_cached_normal_phases(base, normal_changes, args)
     pool = multiprocessing.get_context("spawn").Pool(args.jobs)
     sac_seeds = args.seeds if args.sac_seeds is None else args.sac_seeds
+    reactions = replayed_reactions(args, configs[0]) if args.sac_reaction else {}
     sac_normals = ([pool.apply_async(sac_normal_phase, ((seed, args.normal_steps, args.cache),)) for seed in sac_seeds]
-                   if args.sac_transfer else [])
+                   if args.sac_transfer or reactions else [])
     normals = ([] if args.references_only else
                pool.map(normal_phase, [(base, normal_changes, seed, args.normal_steps, args.eval_every, args.cache)
                                        for seed in args.seeds], chunksize=1))
@@ -303,8 +353,11 @@ def run_all(args: argparse.Namespace, base: dict[str, Any], normal_changes: dict
     pending += [pool.apply_async(fresh_sac, (job,)) for job in sac_jobs] if args.sac else []
     pending += [pool.apply_async(fresh_flow, ((base, *job),)) for job in fresh_jobs] if args.fresh else []
     for normal in (result.get() for result in sac_normals):
+        replays = ([None] if args.sac_transfer else []) + ([True] if reactions else [])
         pending += [pool.apply_async(sac_fault_phase, ((normal["seed"], fault, normal["path"], args.fault_steps,
-                                                        args.eval_every),)) for fault in args.faults]
+                                                        args.eval_every,
+                                                        reactions[fault, normal["seed"]] if replay else None),))
+                    for fault in args.faults for replay in replays]
     runs = []
     for result in pending:  # each finished run is written at once: a stopped sweep keeps what it did
         runs.append(result.get())
@@ -320,7 +373,7 @@ def print_tables(runs: list[dict[str, Any]], base: dict[str, Any], configs: list
     """Per fault: every config's and reference's final return, recovery, detections; paired differences."""
     changes = {name: {k: v for k, v in values.items() if k != "seed" and base.get(k) != v} for name, values in configs}
     present = {run["name"] for run in runs}
-    references = [name for name in ("fresh SAC", "transferred SAC", "fresh WINFlowNets") if name in present]
+    references = [name for name in ("fresh SAC", "transferred SAC", SAC_REACTION, "fresh WINFlowNets") if name in present]
     for fault in args.faults:
         fault_runs = [run for run in runs if run["fault"] == fault]
         # Recovery (analysis.metrics): within 10 % of the fresh SAC level's margin over zero torque on

@@ -195,27 +195,53 @@ def test_adaptation_probe_caches_each_base_config_apart_with_its_curve_and_goes_
     from winflow_ros.flownets import WINFlowNetsAgent
 
     module = _bench_module("bench_adaptation")
+    default_discount = module.default_config().discount
     assert module.normal_phase_path("C", 1, 500, {}).name == "normal_s1_500.ckpt"  # the default's name, as before
     cache, out = tmp_path / "cache", tmp_path / "runs.json"
     result = subprocess.run(
         [sys.executable, str(REPO / "bench" / "bench_adaptation.py"), "--seeds", "0", "--normal-steps", "300",
-         "--fault-steps", "100", "--eval-every", "100", "--faults", "none", "--normal-config", "discount=0.95",
-         "--config", "base:", "--config", "g90:discount=0.9", "--cache", str(cache), "--out", str(out)],
+         "--fault-steps", "100", "--eval-every", "100", "--faults", "none", "--normal-config", "discount=0.9",
+         "--config", "base:", "--config", "g85:discount=0.85", "--cache", str(cache), "--out", str(out)],
         env=dict(os.environ), capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     saved = json.loads(out.read_text())
-    assert saved["normal_config"] == {"discount": 0.95}
+    assert saved["normal_config"] == {"discount": 0.9}
     assert [step for step, _ in saved["normals"][0]["curve"]] == [100, 200, 300]
-    assert WINFlowNetsAgent.load(cache / "normal_s0_300_discount=0.95.ckpt").config.discount == 0.95
+    assert WINFlowNetsAgent.load(cache / "normal_s0_300_discount=0.9.ckpt").config.discount == 0.9
     assert sorted((run["name"], run["fault"], len(run["curve"])) for run in saved["runs"]) == [
-        ("base", "none", 2), ("g90", "none", 2)]
+        ("base", "none", 2), ("g85", "none", 2)]
     # each config's changes are printed against the base: the base config itself has none
-    assert "| {}" in result.stdout and "| {'discount': 0.9}" in result.stdout
+    assert "| {}" in result.stdout and "| {'discount': 0.85}" in result.stdout
     assert "none: zero torque" in result.stdout
     # A cached phase of other settings under the asked-for name (as after a change of the default) is refused.
-    (cache / "normal_s0_300_discount=0.95.ckpt").rename(cache / "normal_s0_300.ckpt")
+    (cache / "normal_s0_300_discount=0.9.ckpt").rename(cache / "normal_s0_300.ckpt")
     refused = subprocess.run(
         [sys.executable, str(REPO / "bench" / "bench_adaptation.py"), "--seeds", "0", "--normal-steps", "300",
          "--fault-steps", "100", "--faults", "none", "--cache", str(cache)],
         env=dict(os.environ), capture_output=True, text=True, timeout=300)
-    assert refused.returncode == 1 and "'discount': (0.95, 0.99)" in refused.stderr, refused.stderr
+    assert refused.returncode == 1 and f"'discount': (0.9, {default_discount})" in refused.stderr, refused.stderr
+
+
+def test_adaptation_probe_replays_a_saved_flow_runs_reaction_on_transferred_sac(tmp_path):
+    """--sac-reaction: SAC from the same normal phase as transferred SAC, equal to it up to the replayed
+    detection and different after it (the batch share since the change and the reset output layers)."""
+    saved = tmp_path / "flows.json"
+    detection = {"kind": "change", "env_step": 350, "change_step": 320, "after_switch": 50, "reacted": True,
+                 "flow_reset": "last"}
+    run = {"name": "flows", "fault": "actuator_damage", "seed": 0, "curve": [[0, -5.0]], "repair_step": 200,
+           "detections": [detection, {**detection, "env_step": 380, "after_switch": 80, "reacted": False}]}
+    saved.write_text(json.dumps({"runs": [run]}))
+    script = [sys.executable, str(REPO / "bench" / "bench_adaptation.py"), "--references-only", "--seeds", "0",
+              "--normal-steps", "300", "--fault-steps", "200", "--eval-every", "50", "--faults", "actuator_damage",
+              "--sac-transfer", "--sac-reaction", str(saved), "--cache", str(tmp_path / "cache"), "--jobs", "2"]
+    missing = subprocess.run(script + ["--config", "other:"], env=dict(os.environ), capture_output=True, text=True,
+                             timeout=300)
+    assert missing.returncode == 1 and "has no run of 'other'" in missing.stderr, missing.stderr
+    result = subprocess.run(script + ["--config", "flows:", "--out", str(tmp_path / "refs.json")],
+                            env=dict(os.environ), capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    curves = {r["name"]: [mean for _, mean in r["curve"]] for r in json.loads((tmp_path / "refs.json").read_text())["runs"]}
+    plain, reacting = curves["transferred SAC"], curves["SAC + the flows' reaction"]
+    assert len(plain) == len(reacting) == 5
+    assert plain[:2] == reacting[:2] and plain[2:] != reacting[2:]   # the same up to +50, then the reaction
+    assert "SAC + the flows' reaction" in result.stdout
