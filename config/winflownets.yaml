@@ -12,7 +12,7 @@ seed: 0                         # seeds network initialisation, action sampling 
 # flow reward R > 0 from the dense Reacher reward r
 flow_reward: exp_return         # exp_return: R(tau) = exp(flow_beta * discounted return) | exp_dense | sparse_terminal
 flow_beta: 100.0                # exp_return: inverse temperature; log F = flow_beta * F's output (reward units)
-discount: 0.99                  # exp_return: gamma; < 1 bootstraps through the 50-step time limit
+discount: 0.95                  # exp_return: gamma; < 1 bootstraps through the 50-step time limit (0.95, not SAC's 0.99: docs/learning.md, "The discount")
 target_update_rate: 0.005       # exp_return: Polyak rate of the copy of F that gives the outflow
 control_cost: 1.0               # exp_return: edge reward of a retrieved parent, -distance - control_cost |u|^2
 reward_temperature: 0.1         # exp_dense: R = exp(r / reward_temperature) per step (additive flows)

@@ -136,8 +136,8 @@ class WINFlowNetsConfig:
         help="flow_beta_tuning: the sampler's differential entropy per action dimension, nats (SAC: -1; uniform: log 2)")
     flow_beta_lr: float = _positive(3e-4, 1.0, section=_FLOW_REWARD, probe=True,
         help="flow_beta_tuning: step on log beta per env step and nat of entropy above the target")
-    discount: float = _positive(0.99, 1.0, section=_FLOW_REWARD,
-        help="exp_return: gamma; < 1 bootstraps through the 50-step time limit")
+    discount: float = _positive(0.95, 1.0, section=_FLOW_REWARD,
+        help="exp_return: gamma; < 1 bootstraps through the 50-step time limit (0.95, not SAC's 0.99: docs/learning.md, \"The discount\")")
     target_update_rate: float = _positive(0.005, 1.0, section=_FLOW_REWARD,
         help="exp_return: Polyak rate of the copy of F that gives the outflow")
     control_cost: float = _field(1.0, _Rule(float, 0.0), section=_FLOW_REWARD,
