@@ -14,8 +14,10 @@ the switch (and from the repair) with the share of transitions the first one fou
 every evaluation after the switch and the mean change from one evaluation to the next (its swing), false
 alarms of the normal phase, paired differences against the
 first config with a 95 % bootstrap CI, and zero torque and a fresh SB3 SAC (--sac) under each fault
-on the same evaluation episodes. --sac-transfer: SAC trained on the intact arm first; --sac-reaction RUNS.json:
-that SAC replaying the flows' reaction at the detections of a saved flow run (issue 18's honesty row). docs/learning.md ("Adapting to faults") has the commands and figures.
+on the same evaluation episodes. --sac-transfer: SAC trained on the intact arm first; --sac-reaction
+RUNS.json: that SAC replaying the flows' reaction at the detections of a saved flow run (issue 18's
+honesty row). --faults none keeps training on the intact arm. docs/learning.md ("Adapting to faults",
+"The discount") has the commands and figures.
 """
 from __future__ import annotations
 
