@@ -159,7 +159,7 @@ def test_adaptation_probe_runs_the_references_alone_when_asked(tmp_path):
     script = [sys.executable, str(REPO / "bench" / "bench_adaptation.py"), "--references-only", "--seeds", "0",
               "--faults", "actuator_damage", "--cache", str(tmp_path / "cache")]
     refused = subprocess.run(script, env=dict(os.environ), capture_output=True, text=True, timeout=300)
-    assert refused.returncode == 2 and "--references-only needs --sac, --fresh or --sac-transfer" in refused.stderr
+    assert refused.returncode == 2 and "--references-only needs --sac, --fresh, --sac-transfer or --sac-reaction" in refused.stderr
     result = subprocess.run(script + ["--fresh", "--fault-steps", "200", "--eval-every", "100", "--out",
                                       str(tmp_path / "refs.json")], env=dict(os.environ),
                             capture_output=True, text=True, timeout=300)
