@@ -42,6 +42,7 @@ from winflow_ros.analysis import metrics  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
 from winflow_ros.benchmark.spec import CONDITION_FAULTS, DEFAULT_EVAL_SEED, ReplayReaction, derived_seed  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
+from winflow_ros.flownets.checkpoint import read_checkpoint  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
 from winflow_ros.env.gym_env import make_env  # noqa: E402
 
@@ -61,20 +62,22 @@ FAULT_FIELDS = frozenset(field.name for field in dataclasses.fields(WINFlowNetsC
                          if field.metadata["section"].startswith("fault detection"))
 
 
-def cached_config_differences(agent: WINFlowNetsAgent, wanted: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
-    """{field: (cached, wanted)} where a cached normal-phase agent was trained with another config than asked for;
-    the fault section's fields count only where the phase had a detection (else they did nothing in it)."""
-    cached = agent.config.to_dict()
-    ignored = FAULT_FIELDS if not agent.detections else frozenset()
+def cached_config_differences(state: dict[str, Any], wanted: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """{field: (cached, wanted)} where a cached normal-phase agent (its checkpoint's state) was trained with another
+    config than asked for; the fault section's fields count only where the phase had a detection (else they did
+    nothing in it)."""
+    cached = state["config"]
+    ignored = FAULT_FIELDS if not state["monitor"]["detections"] else frozenset()
     return {key: (cached.get(key), value) for key, value in wanted.items()
             if key not in ignored and cached.get(key) != value}
 
 
 def check_cached_normal_phases(base: dict[str, Any], normal_changes: dict[str, Any], args: argparse.Namespace) -> None:
-    """Refuse a cached normal phase trained with other settings (e.g. one cached before the default changed)."""
+    """Refuse a cached normal phase trained with other settings (e.g. one cached before the default changed).
+    Only the checkpoint's state is read: no agent is built and the process's random streams stay as they are."""
     for seed in args.seeds:
         path = normal_phase_path(args.cache, seed, args.normal_steps, normal_changes)
-        if path.exists() and (differences := cached_config_differences(WINFlowNetsAgent.load(path), {**base, "seed": seed})):
+        if path.exists() and (differences := cached_config_differences(read_checkpoint(path), {**base, "seed": seed})):
             raise SystemExit(f"{path} was trained with other settings than asked for ({{field: (cached, asked)}}: "
                              f"{differences}): use another --cache or --normal-config")
 
@@ -222,14 +225,9 @@ def replayed_reaction(run: dict[str, Any], values: dict[str, Any]) -> ReplayReac
     if not values["reaction"] or values["adapt_steps"] < 1:
         raise SystemExit(f"--sac-reaction: {run['name']} does not react (reaction, adapt_steps: "
                          f"{values['reaction']}, {values['adapt_steps']})")
-    reacting = [d for d in run["detections"] if 0 < d["after_switch"] <= run["repair_step"] and d.get("reacted", True)]
-    return ReplayReaction(
-        detections=tuple((int(d["env_step"]), int(d["change_step"])) for d in reacting),
-        steps=int(values["adapt_steps"]), recent_fraction=float(values["adapt_recent_fraction"]),
-        source=f"{run['name']} {run['fault']} seed {run['seed']}",
-        recent_fraction_after=float(values["adapt_recent_fraction_after"]),
-        resets=tuple(str(d.get("flow_reset", "none")) for d in reacting),
-    )
+    return ReplayReaction.from_detections(
+        [d for d in run["detections"] if 0 < d["after_switch"] <= run["repair_step"]], values,
+        f"{run['name']} {run['fault']} seed {run['seed']}")
 
 
 def final(run: dict[str, Any]) -> float:

@@ -213,15 +213,7 @@ def replayed_reaction(results_dir: Path, condition: str, seed: int, normal_steps
                          f"this sweep {normal_steps} + {fault_steps}")
     if not config.get("reaction", False):
         raise ValueError(f"--reaction-from: {path} did not react to its detections (reaction: false)")
-    # A detection that started no reaction (below adapt_react_min_change; records before that field all
-    # reacted) left the reaction in progress as it was: it is not replayed.
-    reacting = [d for d in detections if d["env_step"] >= normal_steps and d.get("reacted", True)]
-    return ReplayReaction(
-        detections=tuple((int(d["env_step"]), int(d["change_step"])) for d in reacting),
-        steps=int(config["adapt_steps"]), recent_fraction=float(config["adapt_recent_fraction"]), source=source,
-        recent_fraction_after=float(config.get("adapt_recent_fraction_after", 0.0)),
-        resets=tuple(str(d.get("flow_reset", "none")) for d in reacting),
-    )
+    return ReplayReaction.from_detections([d for d in detections if d["env_step"] >= normal_steps], config, source)
 
 
 def _plan(

@@ -93,6 +93,19 @@ class ReplayReaction:
                 return (change, share) if share > 0.0 else None
         return None
 
+    @classmethod
+    def from_detections(cls, detections: list[dict[str, Any]], config: dict[str, Any], source: str) -> ReplayReaction:
+        """The reaction a flow run with `config` (its config's fields) made at `detections` (its detection records,
+        those of the phase to replay): only the detections that started a reaction count (one below
+        adapt_react_min_change left the reaction in progress as it was; records from before that field all reacted)."""
+        reacting = [d for d in detections if d.get("reacted", True)]
+        return cls(
+            detections=tuple((int(d["env_step"]), int(d["change_step"])) for d in reacting),
+            steps=int(config["adapt_steps"]), recent_fraction=float(config["adapt_recent_fraction"]), source=source,
+            recent_fraction_after=float(config.get("adapt_recent_fraction_after", 0.0)),
+            resets=tuple(str(d.get("flow_reset", "none")) for d in reacting),
+        )
+
     @property
     def reset_steps(self) -> dict[int, str]:
         """{env step of a detection: what of F the flow run re-initialised there} where it did."""
