@@ -115,3 +115,4 @@ winflow_policy:
     adapt_share_follows_change: false  # scale adapt_recent_fraction_after by the share of the arm's transitions the change made G's model miss, measured at the detection (all under actuator damage, the steps at the new stop under reduced ROM)
     adapt_stale_inflow: both        # from a detection on, F's inflow at steps from before the change: both (the observed edge and G's parents), observed (the observed edge only: G follows the arm since the change), retrieved (G's parents only), familiar (both where the step's child state lies near data since the change, else observed)
     adapt_sampling_temperature: 1.0  # training actions drawn from softmax(beta F / this) while reacting (1: as always)
+    adapt_discount: 0.0             # F's discount from a reacting change detection on, until a reacting revert (0: discount throughout; a weakened arm needs a longer horizon)

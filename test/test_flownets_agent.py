@@ -393,6 +393,15 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
     plan = agent.monitor.plan(agent.config, agent.env_steps, agent.flow_buffer.size)
     assert plan.recent_window == agent.env_steps - detection["change_step"]
     assert (plan.target_update_rate, plan.retrieval_updates) == (0.05, 20)
+    # With adapt_discount F trains at that discount from the change on (its updates see it in their config).
+    discounts, train = [], agent.flow_update.train
+    agent.flow_update.train = lambda updates, config, *rest: discounts.append(config.discount) or train(updates, config, *rest)
+    agent.config = agent.config.replace(adapt_discount=0.99)
+    run_episode(env, agent)
+    agent.config = agent.config.replace(adapt_discount=0.0)
+    run_episode(env, agent)
+    assert discounts == [0.99, config.discount] and agent.config.discount == config.discount
+    del agent.flow_update.train
     # The reaction switched off at runtime: the same detection, uniform batches and the usual rates.
     agent.config = agent.config.replace(reaction=False)
     plan = agent.monitor.plan(agent.config, agent.env_steps, agent.flow_buffer.size)

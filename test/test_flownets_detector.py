@@ -162,6 +162,29 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
 
 
 
+def test_the_discount_is_adapt_discounts_from_a_reacting_change_until_a_reacting_revert():
+    monitor = FaultMonitor(DetectorSettings())
+
+    class Config:
+        reaction, discount, adapt_discount = True, 0.95, 0.99
+
+    assert monitor.discount(Config) == 0.95  # no detection yet
+    monitor.detections.append({"kind": "change", "reacted": True})
+    assert monitor.discount(Config) == 0.99
+    monitor.detections.append({"kind": "change", "reacted": False})  # started no reaction: the arm as at the last one
+    assert monitor.discount(Config) == 0.99
+    monitor.detections.append({"kind": "revert", "reacted": False})
+    assert monitor.discount(Config) == 0.99
+    monitor.detections.append({"kind": "revert", "reacted": True})  # the arm is back as G knew it
+    assert monitor.discount(Config) == 0.95
+    monitor.detections.append({"kind": "change"})  # records from before `reacted` existed all reacted
+    assert monitor.discount(Config) == 0.99
+    Config.reaction = False
+    assert monitor.discount(Config) == 0.95
+    Config.reaction, Config.adapt_discount = True, 0.0
+    assert monitor.discount(Config) == 0.95
+
+
 def test_a_replay_finds_what_the_live_detector_found_and_min_level_drops_rises_of_tiny_errors():
     rows = SERIES["seed0"]["rows"]
     series = [(env_step, error) for env_step, _, error in rows]

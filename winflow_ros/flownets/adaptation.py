@@ -30,7 +30,8 @@ Reaction (the `reaction` switch on): for `adapt_steps` env steps after a detecti
 buffer keeps the older ones: what still holds, such as the target geometry and unaffected joints,
 keeps being replayed), F takes `adapt_flow_updates_per_episode` updates per episode and G
 `adapt_retrieval_updates` (a short G warm-up on the new arm), F's outflow copy follows at
-`adapt_target_rate` and training actions are drawn at `adapt_sampling_temperature`. From the
+`adapt_target_rate` and training actions are drawn at `adapt_sampling_temperature`. With `adapt_discount`
+F's discount is that from the detection until a revert. From the
 detection until the next one, G's batches draw `adapt_retrieval_recent_fraction` of their
 transitions from those since the change, so G follows the arm as it is (and the detector's baseline
 with it), and once the reaction ends F's batches draw `adapt_recent_fraction_after` of theirs from
@@ -284,6 +285,15 @@ class FaultMonitor:
         if config.reaction and self.reacting(env_steps):
             return scale / config.adapt_sampling_temperature
         return scale
+
+    def discount(self, config: Any) -> float:
+        """F's discount: adapt_discount (where set) from a reacting change detection on, until a reacting revert
+        (the arm back as G knew it), else config.discount. A weakened arm takes longer to reach a target, so its
+        values need a longer horizon than the intact arm's (docs/learning.md, "The discount")."""
+        reacted = [record for record in self.detections if record.get("reacted", True)]
+        if config.reaction and config.adapt_discount > 0.0 and reacted and reacted[-1]["kind"] == "change":
+            return config.adapt_discount
+        return config.discount
 
     def plan(self, config: Any, env_steps: int, buffer_size: int) -> BatchPlan:
         """The sampling and update settings for the updates at env_steps."""

@@ -276,6 +276,8 @@ class WINFlowNetsAgent(Checkpointable):
                 seed = np.random.SeedSequence(config.seed, spawn_key=(_RESET_STREAM, len(self.detections)))
                 self.flow_update.reset(self.last_detection["flow_reset"], torch_seed(seed))
         plan = self.monitor.plan(config, self.env_steps, self.flow_buffer.size)
+        if (discount := self.monitor.discount(config)) != config.discount:
+            config = config.replace(discount=discount)
         tuned: dict[str, float] = {}
         if self.beta_tuner is not None:
             obs, _, _ = self.flow_buffer.last_transitions(episode_length)
