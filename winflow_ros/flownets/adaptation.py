@@ -263,12 +263,18 @@ class FaultMonitor:
         return record
 
     @property
+    def last_reaction(self) -> dict[str, Any] | None:
+        """The last detection that was reacted to (records from before `reacted` existed all were), None before one.
+        A detection that started no reaction (record["reacted"] False) left the reaction, its change point and
+        what follows from them as they were."""
+        return next((record for record in reversed(self.detections) if record.get("reacted", True)), None)
+
+    @property
     def changed(self) -> float:
         """The changed_share of the last detection that was reacted to (the reaction's lasting share follows it): how
-        much of the older data it made wrong (1 where not measured or none). A detection that started no reaction
-        (record["reacted"] False) left the reaction and its change point as they were, so it leaves this too."""
-        reacted = [record for record in self.detections if record.get("reacted", True)]
-        return float(reacted[-1].get("changed_share", 1.0)) if reacted else 1.0
+        much of the older data it made wrong (1 where not measured or none)."""
+        reaction = self.last_reaction
+        return 1.0 if reaction is None else float(reaction.get("changed_share", 1.0))
 
     @staticmethod
     def _frozen_copy(retrieval: RetrievalNetwork) -> RetrievalNetwork:
@@ -290,8 +296,8 @@ class FaultMonitor:
         """F's discount: adapt_discount (where set) from a reacting change detection on, until a reacting revert
         (the arm back as G knew it), else config.discount. A weakened arm takes longer to reach a target, so its
         values need a longer horizon than the intact arm's (docs/learning.md, "The discount")."""
-        reacted = [record for record in self.detections if record.get("reacted", True)]
-        if config.reaction and config.adapt_discount > 0.0 and reacted and reacted[-1]["kind"] == "change":
+        reaction = self.last_reaction
+        if config.reaction and config.adapt_discount > 0.0 and reaction is not None and reaction["kind"] == "change":
             return config.adapt_discount
         return config.discount
 
