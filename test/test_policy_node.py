@@ -147,105 +147,110 @@ def probe():
 def test_policy_learns_over_ros_saves_loads_and_survives_the_sim_going_away(tmp_path: Path, probe: Probe) -> None:
     checkpoints = tmp_path / "checkpoints"
     sim_args = ros_args(SIM_YAML, {"mode": "lockstep"})
-    with node_process("sim_bridge.sim_node", sim_args, log_path=tmp_path / "sim.log") as sim, \
-            node_process("winflow_ros.nodes.policy_node", ros_args(POLICY_YAML, {**FAST, "checkpoint_dir": checkpoints}),
-                         log_path=tmp_path / "policy.log") as policy:
-        # Warm-up (uniform actions, G trains), then dual training (F acts, F and G train), with a round of
-        # two evaluation episodes (argmax of F on fixed targets, not stored, no update) after every third.
-        probe.wait(lambda: sum(e["phase"] == "dual" for e in probe.episodes[:-1]) >= 7, 180, "dual-phase episodes")
-        assert policy.poll() is None and sim.poll() is None
-        warmup = [e for e in probe.episodes if e["phase"] == "warmup"]
-        dual = [e for e in probe.episodes if e["phase"] == "dual"]
-        assert warmup and warmup[-1]["env_steps"] == FAST["warmup_steps"]
-        assert all(e["losses"]["flow_loss"] is None and e["losses"]["retrieval_loss"] > 0 for e in warmup)
-        assert not any(e["evaluation"] for e in warmup)  # uniform by design in warm-up: nothing to evaluate
-        assert [e["evaluation"] for e in dual] == round_pattern(len(dual))
-        training = [e for e in probe.episodes if not e["evaluation"]]
-        assert all(e["losses"]["flow_loss"] is not None for e in training if e["phase"] == "dual")
-        steps = [e["env_steps"] for e in training]
-        assert steps == list(range(steps[0], steps[-1] + 1, 50))  # 50 steps per training episode, none lost
-        assert all(e["buffer_size"] == e["env_steps"] for e in probe.episodes)  # one shared buffer
-        for before, evaluation, after in zip(probe.episodes, probe.episodes[1:], probe.episodes[2:]):
-            if evaluation["evaluation"]:  # neither stored nor counted nor trained on
-                assert (evaluation["buffer_size"], evaluation["env_steps"], evaluation["episode"]) == \
-                    (before["buffer_size"], before["env_steps"], before["episode"])
-                assert evaluation["losses"]["flow_loss"] is None and evaluation["losses"]["retrieval_loss"] is None
-                assert after["buffer_size"] == evaluation["buffer_size"] + (0 if after["evaluation"] else 50)
-        assert all(-200 < e["return"] < 0 and e["sim_time"] > 0 for e in probe.episodes)
-        probe.wait(lambda: len(probe.returns) >= len(training), 10, "episode returns")
-        assert probe.returns[-len(training):] == [e["return"] for e in training]  # training returns only
-        assert probe.phases[-1] == "dual" and "warmup" in probe.phases
-        assert all(len(c) == 2 and all(-1 <= a <= 1 for a in c) for c in probe.commands)
-        probe.wait(lambda: probe.diagnostics and probe.diagnostics[-1]["phase"] == "dual", 10, "diagnostics")
-        assert probe.diagnostics[-1]["dropped_states"] == "0"
-        assert float(probe.diagnostics[-1]["latency_p99_ms"]) > 0
+    # The sim starts once this probe hears the policy's per-episode topics (volatile): the short warm-up would
+    # otherwise be over before a slow discovery matched them, and its records lost.
+    with node_process("winflow_ros.nodes.policy_node", ros_args(POLICY_YAML, {**FAST, "checkpoint_dir": checkpoints}),
+                      log_path=tmp_path / "policy.log") as policy:
+        probe.wait(lambda: all(probe.node.count_publishers(topic) for topic in
+                               ("/learning/episode", "/learning/episode_return")), 60,
+                   "the policy's learning/episode and learning/episode_return publishers")
+        with node_process("sim_bridge.sim_node", sim_args, log_path=tmp_path / "sim.log") as sim:
+            # Warm-up (uniform actions, G trains), then dual training (F acts, F and G train), with a round of
+            # two evaluation episodes (argmax of F on fixed targets, not stored, no update) after every third.
+            probe.wait(lambda: sum(e["phase"] == "dual" for e in probe.episodes[:-1]) >= 7, 180, "dual-phase episodes")
+            assert policy.poll() is None and sim.poll() is None
+            warmup = [e for e in probe.episodes if e["phase"] == "warmup"]
+            dual = [e for e in probe.episodes if e["phase"] == "dual"]
+            assert warmup and warmup[-1]["env_steps"] == FAST["warmup_steps"]
+            assert all(e["losses"]["flow_loss"] is None and e["losses"]["retrieval_loss"] > 0 for e in warmup)
+            assert not any(e["evaluation"] for e in warmup)  # uniform by design in warm-up: nothing to evaluate
+            assert [e["evaluation"] for e in dual] == round_pattern(len(dual))
+            training = [e for e in probe.episodes if not e["evaluation"]]
+            assert all(e["losses"]["flow_loss"] is not None for e in training if e["phase"] == "dual")
+            steps = [e["env_steps"] for e in training]
+            assert steps == list(range(steps[0], steps[-1] + 1, 50))  # 50 steps per training episode, none lost
+            assert all(e["buffer_size"] == e["env_steps"] for e in probe.episodes)  # one shared buffer
+            for before, evaluation, after in zip(probe.episodes, probe.episodes[1:], probe.episodes[2:]):
+                if evaluation["evaluation"]:  # neither stored nor counted nor trained on
+                    assert (evaluation["buffer_size"], evaluation["env_steps"], evaluation["episode"]) == \
+                        (before["buffer_size"], before["env_steps"], before["episode"])
+                    assert evaluation["losses"]["flow_loss"] is None and evaluation["losses"]["retrieval_loss"] is None
+                    assert after["buffer_size"] == evaluation["buffer_size"] + (0 if after["evaluation"] else 50)
+            assert all(-200 < e["return"] < 0 and e["sim_time"] > 0 for e in probe.episodes)
+            probe.wait(lambda: len(probe.returns) >= len(training), 10, "episode returns")
+            assert probe.returns[-len(training):] == [e["return"] for e in training]  # training returns only
+            assert probe.phases[-1] == "dual" and "warmup" in probe.phases
+            assert all(len(c) == 2 and all(-1 <= a <= 1 for a in c) for c in probe.commands)
+            probe.wait(lambda: probe.diagnostics and probe.diagnostics[-1]["phase"] == "dual", 10, "diagnostics")
+            assert probe.diagnostics[-1]["dropped_states"] == "0"
+            assert float(probe.diagnostics[-1]["latency_p99_ms"]) > 0
 
-        # Parameters: every learning field and node setting, validated by the config, fixed ones fixed.
-        names = probe.parameter_names()
-        assert set(policy_parameters()) | {"use_sim_time", "start_type_description_service"} == names
-        refused = probe.set("flow_actions", 0)
-        assert not refused.successful and "flow_actions" in refused.reason
-        assert not probe.set("flow_hidden", 64).successful
-        assert not probe.set("mode", "realtime").successful
-        refused = probe.set("eval_every_episodes", -1)
-        assert not refused.successful and probe.get("eval_every_episodes") == 3
-        assert probe.set("flow_actions", 16).successful and probe.get("flow_actions") == 16
+            # Parameters: every learning field and node setting, validated by the config, fixed ones fixed.
+            names = probe.parameter_names()
+            assert set(policy_parameters()) | {"use_sim_time", "start_type_description_service"} == names
+            refused = probe.set("flow_actions", 0)
+            assert not refused.successful and "flow_actions" in refused.reason
+            assert not probe.set("flow_hidden", 64).successful
+            assert not probe.set("mode", "realtime").successful
+            refused = probe.set("eval_every_episodes", -1)
+            assert not refused.successful and probe.get("eval_every_episodes") == 3
+            assert probe.set("flow_actions", 16).successful and probe.get("flow_actions") == 16
 
-        # Save, then a corrupt file is refused and changes nothing, then the real load rewinds the counters.
-        saved = probe.trigger(probe.save)
-        assert saved.success, saved.message
-        saved_steps = int(re.search(r"(\d+) env steps", saved.message).group(1))
-        checkpoint = checkpoints / CHECKPOINT_FILE
-        good = tmp_path / "good.ckpt"
-        shutil.copyfile(checkpoint, good)
-        checkpoint.write_bytes(b"not a checkpoint" + checkpoint.read_bytes()[16:200])
-        corrupt = probe.trigger(probe.load)
-        assert not corrupt.success and "agent unchanged" in corrupt.message, corrupt.message
-        probe.wait(lambda: probe.episodes[-1]["env_steps"] >= saved_steps + 100, 60, "training to go on")
-        shutil.copyfile(good, checkpoint)
-        before_load = len(probe.episodes)
-        loaded = probe.trigger(probe.load)
-        assert loaded.success and f"{saved_steps} env steps" in loaded.message, loaded.message
-        probe.wait(lambda: any(e["env_steps"] == saved_steps + 50 for e in probe.episodes[before_load:]), 60,
-                   "the first episode of the loaded agent")
+            # Save, then a corrupt file is refused and changes nothing, then the real load rewinds the counters.
+            saved = probe.trigger(probe.save)
+            assert saved.success, saved.message
+            saved_steps = int(re.search(r"(\d+) env steps", saved.message).group(1))
+            checkpoint = checkpoints / CHECKPOINT_FILE
+            good = tmp_path / "good.ckpt"
+            shutil.copyfile(checkpoint, good)
+            checkpoint.write_bytes(b"not a checkpoint" + checkpoint.read_bytes()[16:200])
+            corrupt = probe.trigger(probe.load)
+            assert not corrupt.success and "agent unchanged" in corrupt.message, corrupt.message
+            probe.wait(lambda: probe.episodes[-1]["env_steps"] >= saved_steps + 100, 60, "training to go on")
+            shutil.copyfile(good, checkpoint)
+            before_load = len(probe.episodes)
+            loaded = probe.trigger(probe.load)
+            assert loaded.success and f"{saved_steps} env steps" in loaded.message, loaded.message
+            probe.wait(lambda: any(e["env_steps"] == saved_steps + 50 for e in probe.episodes[before_load:]), 60,
+                       "the first episode of the loaded agent")
 
-        # Periodic checkpoints, switched on at runtime: a loadable file every 2 trained episodes.
-        periodic = tmp_path / "periodic"
-        assert probe.set("checkpoint_dir", str(periodic)).successful
-        assert probe.set("checkpoint_every_episodes", 2).successful
-        probe.wait(lambda: (periodic / CHECKPOINT_FILE).exists(), 60, "a periodic checkpoint")
-        assert probe.set("checkpoint_every_episodes", 0).successful
-        periodic_agent = WINFlowNetsAgent.load(periodic / CHECKPOINT_FILE)
-        assert periodic_agent.episodes % 2 == 0 and periodic_agent.env_steps > saved_steps
-        assert periodic_agent.config.flow_actions == 16  # the runtime value set above
-        # An empty checkpoint_dir is the default folder, $ROS_HOME/winflow_policy (conftest: a temporary ROS_HOME).
-        assert probe.set("checkpoint_dir", "").successful
-        default_saved = probe.trigger(probe.save)
-        default_file = Path(os.environ["ROS_HOME"]) / "winflow_policy" / CHECKPOINT_FILE
-        assert default_saved.success and f"saved {default_file} " in default_saved.message, default_saved.message
-        assert WINFlowNetsAgent.load(default_file).env_steps >= periodic_agent.env_steps
+            # Periodic checkpoints, switched on at runtime: a loadable file every 2 trained episodes.
+            periodic = tmp_path / "periodic"
+            assert probe.set("checkpoint_dir", str(periodic)).successful
+            assert probe.set("checkpoint_every_episodes", 2).successful
+            probe.wait(lambda: (periodic / CHECKPOINT_FILE).exists(), 60, "a periodic checkpoint")
+            assert probe.set("checkpoint_every_episodes", 0).successful
+            periodic_agent = WINFlowNetsAgent.load(periodic / CHECKPOINT_FILE)
+            assert periodic_agent.episodes % 2 == 0 and periodic_agent.env_steps > saved_steps
+            assert periodic_agent.config.flow_actions == 16  # the runtime value set above
+            # An empty checkpoint_dir is the default folder, $ROS_HOME/winflow_policy (conftest: a temporary ROS_HOME).
+            assert probe.set("checkpoint_dir", "").successful
+            default_saved = probe.trigger(probe.save)
+            default_file = Path(os.environ["ROS_HOME"]) / "winflow_policy" / CHECKPOINT_FILE
+            assert default_saved.success and f"saved {default_file} " in default_saved.message, default_saved.message
+            assert WINFlowNetsAgent.load(default_file).env_steps >= periodic_agent.env_steps
 
-        # A command the sim never applied (it was paused) is sent again when the sim re-publishes the state.
-        from std_srvs.srv import SetBool
+            # A command the sim never applied (it was paused) is sent again when the sim re-publishes the state.
+            from std_srvs.srv import SetBool
 
-        pause = probe.node.create_client(SetBool, "/reacher_sim/pause")
-        assert probe.call(pause, SetBool.Request(data=True)).success
-        probe.wait(lambda: int(probe.diagnostics[-1]["resent_commands"]) >= 1, 20, "a re-sent command")
-        paused_at = probe.episodes[-1]["env_steps"]
-        assert probe.call(pause, SetBool.Request(data=False)).success
-        probe.wait(lambda: probe.episodes[-1]["env_steps"] >= paused_at + 100, 60, "training after the pause")
+            pause = probe.node.create_client(SetBool, "/reacher_sim/pause")
+            assert probe.call(pause, SetBool.Request(data=True)).success
+            probe.wait(lambda: int(probe.diagnostics[-1]["resent_commands"]) >= 1, 20, "a re-sent command")
+            paused_at = probe.episodes[-1]["env_steps"]
+            assert probe.call(pause, SetBool.Request(data=False)).success
+            probe.wait(lambda: probe.episodes[-1]["env_steps"] >= paused_at + 100, 60, "training after the pause")
 
-        # The sim goes away: the partial episode is dropped, the buffer kept; it comes back: training goes on.
-        assert stop_process(sim) == 0
-        probe.wait(lambda: probe.diagnostics[-1]["sim_connected"] == "false", 20, "the policy to miss the sim")
-        buffer_while_gone = int(probe.diagnostics[-1]["buffer_size"])
-        assert buffer_while_gone > 0
-        last_before = probe.episodes[-1]["env_steps"]
-        with node_process("sim_bridge.sim_node", sim_args, log_path=tmp_path / "sim_again.log"):
-            probe.wait(lambda: probe.episodes[-1]["env_steps"] >= last_before + 100, 60,
-                       "training after the sim is back")
-        assert probe.episodes[-1]["buffer_size"] > buffer_while_gone
-        assert policy.poll() is None
+            # The sim goes away: the partial episode is dropped, the buffer kept; it comes back: training goes on.
+            assert stop_process(sim) == 0
+            probe.wait(lambda: probe.diagnostics[-1]["sim_connected"] == "false", 20, "the policy to miss the sim")
+            buffer_while_gone = int(probe.diagnostics[-1]["buffer_size"])
+            assert buffer_while_gone > 0
+            last_before = probe.episodes[-1]["env_steps"]
+            with node_process("sim_bridge.sim_node", sim_args, log_path=tmp_path / "sim_again.log"):
+                probe.wait(lambda: probe.episodes[-1]["env_steps"] >= last_before + 100, 60,
+                           "training after the sim is back")
+            assert probe.episodes[-1]["buffer_size"] > buffer_while_gone
+            assert policy.poll() is None
     log = (tmp_path / "policy.log").read_text()
     assert re.search(rf"checkpoint {re.escape(str(periodic / CHECKPOINT_FILE))} \| \d+ episodes, \d+ env steps", log)
     assert "no state from the sim" in log and "sim is back" in log
