@@ -80,6 +80,7 @@ winflow_policy:
     adapt_target_rate: 0.005        # Polyak rate of F's outflow copy while reacting
     adapt_retrieval_updates: 50     # G updates per episode while reacting (a short G warm-up on the new arm)
     adapt_retrieval_recent_fraction: 0.5  # share of each G batch drawn from the transitions since the change (1: only those, and F's older edges get parents from a G with no data there)
+    adapt_horizon_power: 0.5        # from a reacting change detection on, until a reacting revert, F's discount is 1 - (1 - discount) * authority^this, authority the actuators' measured effect against the arm's before (a quarter of the torque: 0.975 at 0.95; 0: the discount throughout)
     adapt_flow_updates_per_episode: 50  # F updates per episode while reacting
     adapt_flow_reset: last          # at a detection, re-initialise F (with its copies and Adam's moments): none, last (its output layer), all (every layer; the buffer and G are kept)
     adapt_reset_min_change: 0.1     # adapt_flow_reset only at a detection whose changed_share reaches this (later detections under reduced ROM measured 0.01-0.07: no change of the arm; first ones 0.23-0.42, actuator damage 0.81-0.96)
@@ -115,4 +116,3 @@ winflow_policy:
     adapt_share_follows_change: false  # scale adapt_recent_fraction_after by the share of the arm's transitions the change made G's model miss, measured at the detection (all under actuator damage, the steps at the new stop under reduced ROM)
     adapt_stale_inflow: both        # from a detection on, F's inflow at steps from before the change: both (the observed edge and G's parents), observed (the observed edge only: G follows the arm since the change), retrieved (G's parents only), familiar (both where the step's child state lies near data since the change, else observed)
     adapt_sampling_temperature: 1.0  # training actions drawn from softmax(beta F / this) while reacting (1: as always)
-    adapt_discount: 0.0             # F's discount from a reacting change detection on, until a reacting revert (0: discount throughout; a weakened arm needs a longer horizon)

@@ -77,7 +77,7 @@ adapt_retrieval_updates: 50     # G updates per episode while reacting (a short 
 adapt_retrieval_recent_fraction: 1.0  # share of each G batch drawn from the transitions since the change
 adapt_stale_inflow: both        # from a detection on, F's inflow at steps from before the change: both (the observed edge and G's parents), observed (the observed edge only: G follows the arm since the change), retrieved (G's parents only), familiar (both where the step's child state lies near data since the change, else observed)
 adapt_sampling_temperature: 1.0 # training actions drawn from softmax(beta F / this) while reacting (1: as always)
-adapt_discount: 0.0             # F's discount from a reacting change detection on, until a reacting revert (0: discount throughout; a weakened arm needs a longer horizon)
+adapt_horizon_power: 0.0        # from a reacting change detection on, until a reacting revert, F's discount is 1 - (1 - discount) * authority^this, authority the actuators' measured effect against the arm's before (a quarter of the torque: 0.975 at 0.95; 0: the discount throughout)
 adapt_flow_updates_per_episode: 4   # F updates per episode while reacting
 adapt_flow_reset: none          # at a detection, re-initialise F (with its copies and Adam's moments): none, last (its output layer), all (every layer; the buffer and G are kept)
 adapt_reset_min_change: 0.1     # adapt_flow_reset only at a detection whose changed_share reaches this (later detections under reduced ROM measured 0.01-0.07: no change of the arm; first ones 0.23-0.42, actuator damage 0.81-0.96)

@@ -56,6 +56,7 @@ def test_the_adaptation_record_reacts_until_the_monitors_end_or_not_at_all(agent
     assert (record.kind, record.env_step, record.change_step, record.sim_time) == ("change", 500, 450, 12.5)
     assert record.reacting_until == agent.monitor.reacting_until and math.isnan(record.changed_share)
     assert adaptation_record(agent, {**DETECTION, "changed_share": 0.3}, None).changed_share == 0.3
+    assert math.isnan(record.authority) and adaptation_record(agent, {**DETECTION, "authority": 0.25}, None).authority == 0.25
     agent_without_reaction = WINFlowNetsAgent(TINY.replace(reaction=False), task.OBSERVATION_SIZE, task.ACTION_SIZE)
     assert adaptation_record(agent_without_reaction, DETECTION, None).reacting_until == 500
     assert adaptation_record(agent, {**DETECTION, "reacted": False}, None).reacting_until == 500   # below the floor
@@ -72,6 +73,8 @@ def test_a_report_publishes_the_adaptation_then_the_phase_then_the_episode_recor
     assert ports.training_returns == [ports.records[0]["return"]]
     reporter.report(outcome(agent, adaptation=dataclasses.replace(adaptation, changed_share=0.42)))
     assert ports.warnings("signal 0.05, baseline 0.002; 42% of its transitions changed); reacting until")
+    reporter.report(outcome(agent, adaptation=dataclasses.replace(adaptation, changed_share=0.9, authority=0.25)))
+    assert ports.warnings("90% of its transitions changed; the actuators move it 25% as far as before); reacting")
     reporter.report(outcome(agent, adaptation=dataclasses.replace(adaptation, flow_reset="last")))
     assert ports.warnings("reacting until env step 5500, F re-initialised (its output layer)")
 

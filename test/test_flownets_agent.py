@@ -393,14 +393,17 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
     plan = agent.monitor.plan(agent.config, agent.env_steps, agent.flow_buffer.size)
     assert plan.recent_window == agent.env_steps - detection["change_step"]
     assert (plan.target_update_rate, plan.retrieval_updates) == (0.05, 20)
-    # With adapt_discount F trains at that discount from the change on (its updates see it in their config).
+    # The fit of the action's effect since the change reads the quarter of the torque the damage left, and from
+    # the change on F trains at the longer horizon that follows from it (its updates see it in their config).
+    assert detection["authority"] == pytest.approx(0.25, abs=0.03)
+    assert agent.monitor.discount(agent.config) == pytest.approx(1 - (1 - config.discount) * detection["authority"] ** 0.5)
     discounts, train = [], agent.flow_update.train
     agent.flow_update.train = lambda updates, config, *rest: discounts.append(config.discount) or train(updates, config, *rest)
-    agent.config = agent.config.replace(adapt_discount=0.99)
     run_episode(env, agent)
-    agent.config = agent.config.replace(adapt_discount=0.0)
+    agent.config = agent.config.replace(adapt_horizon_power=0.0)
     run_episode(env, agent)
-    assert discounts == [0.99, config.discount] and agent.config.discount == config.discount
+    assert discounts == [agent.monitor.discount(agent.config.replace(adapt_horizon_power=0.5)), config.discount]
+    assert discounts[0] > config.discount == agent.config.discount
     del agent.flow_update.train
     # The reaction switched off at runtime: the same detection, uniform batches and the usual rates.
     agent.config = agent.config.replace(reaction=False)
@@ -413,6 +416,7 @@ def test_agent_detects_actuator_damage_from_g_and_reacts_on_recent_transitions(t
     assert loaded.monitor.signals == agent.monitor.signals and len(agent.monitor.signals) >= 40
     assert loaded.monitor.state_dict()["change"] == agent.monitor.state_dict()["change"]
     assert loaded.monitor.reference is not None and loaded.monitor.changed == agent.monitor.changed
+    assert np.array_equal(loaded.monitor.nominal_effect, agent.monitor.nominal_effect)
 
 
 def test_auto_precision_is_bf16_only_where_the_cpu_has_native_bf16(tmp_path):

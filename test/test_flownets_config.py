@@ -76,7 +76,7 @@ BAD_VALUES = {
     "adapt_retrieval_recent_fraction": [-0.5, 2.0],
     "adapt_stale_inflow": ["all", True, ""],
     "adapt_sampling_temperature": [0.5, 0, 101.0],
-    "adapt_discount": [-0.1, 1.5],
+    "adapt_horizon_power": [-0.1, 2.5],
     "adapt_flow_updates_per_episode": [-1, 1.5],
     "adapt_flow_reset": ["first", True, ""],
     "adapt_reset_min_change": [-0.1, 1.5, "high"],

@@ -162,26 +162,31 @@ def test_monitor_detects_a_change_then_its_revert_and_plans_the_reaction():
 
 
 
-def test_the_discount_is_adapt_discounts_from_a_reacting_change_until_a_reacting_revert():
+def test_the_discount_follows_the_authority_a_reacting_change_measured_until_a_reacting_revert():
     monitor = FaultMonitor(DetectorSettings())
 
     class Config:
-        reaction, discount, adapt_discount = True, 0.95, 0.99
+        reaction, discount, adapt_horizon_power = True, 0.95, 0.5
 
     assert monitor.discount(Config) == 0.95  # no detection yet
-    monitor.detections.append({"kind": "change", "reacted": True})
-    assert monitor.discount(Config) == 0.99
-    monitor.detections.append({"kind": "change", "reacted": False})  # started no reaction: the arm as at the last one
-    assert monitor.discount(Config) == 0.99
+    monitor.detections.append({"kind": "change", "reacted": True, "authority": 0.25})
+    assert monitor.discount(Config) == pytest.approx(0.975)  # a quarter of the torque: twice the horizon
+    monitor.detections.append({"kind": "change", "reacted": False, "authority": 1.0})  # no reaction: as at the last
+    assert monitor.discount(Config) == pytest.approx(0.975)
     monitor.detections.append({"kind": "revert", "reacted": False})
-    assert monitor.discount(Config) == 0.99
+    assert monitor.discount(Config) == pytest.approx(0.975)
     monitor.detections.append({"kind": "revert", "reacted": True})  # the arm is back as G knew it
     assert monitor.discount(Config) == 0.95
-    monitor.detections.append({"kind": "change"})  # records from before `reacted` existed all reacted
-    assert monitor.discount(Config) == 0.99
+    monitor.detections.append({"kind": "change", "authority": 0.64})  # records from before `reacted` all reacted
+    assert monitor.discount(Config) == pytest.approx(0.96)
+    Config.adapt_horizon_power = 1.0
+    assert monitor.discount(Config) == pytest.approx(0.968)
+    monitor.detections.append({"kind": "change", "reacted": True})  # records from before the authority: unmeasured
+    assert monitor.discount(Config) == 0.95
+    monitor.detections[-1]["authority"] = 0.25
     Config.reaction = False
     assert monitor.discount(Config) == 0.95
-    Config.reaction, Config.adapt_discount = True, 0.0
+    Config.reaction, Config.adapt_horizon_power = True, 0.0
     assert monitor.discount(Config) == 0.95
 
 

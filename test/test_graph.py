@@ -47,8 +47,8 @@ def test_an_evaluation_round_episode_keeps_its_round_and_index():
 
 def test_an_adaptation_record_round_trips_and_needs_a_kind_and_a_step():
     record = AdaptationRecord(kind="change", env_step=15250, change_step=15000, signal=0.047, baseline=0.0021,
-                              statistic=8.6, reacting_until=20250, changed_share=0.9, flow_reset="last", sim_time=318.5,
-                              wall_time=2.0)
+                              statistic=8.6, reacting_until=20250, changed_share=0.9, flow_reset="last", authority=0.25,
+                              sim_time=318.5, wall_time=2.0)
     assert AdaptationRecord.from_json(record.to_json()) == record
     for text in ('{"env_step": 5}', '{"kind": "change"}', '{"kind": "change", "env_step": "5"}', "[]"):
         with pytest.raises(RecordError):
@@ -56,6 +56,7 @@ def test_an_adaptation_record_round_trips_and_needs_a_kind_and_a_step():
     older = AdaptationRecord.from_json('{"kind": "revert", "env_step": 900}')
     assert (older.change_step, older.reacting_until, older.sim_time) == (900, 900, None)
     assert math.isnan(older.signal) and math.isnan(older.changed_share) and older.flow_reset == "none"
+    assert math.isnan(older.authority)
 
 
 def test_node_and_topic_names_are_unique():

@@ -68,7 +68,8 @@ LEVELS = {"actuator_damage": -10.0, "reduced_rom": -10.0}  # the designed runs' 
 def _detection(env_step: int, wall_time: float, kind: str = "change", changed_share: float | None = None) -> str:
     record = {"kind": kind, "env_step": env_step, "change_step": env_step - 100, "signal": 0.05,
               "baseline": 0.006, "statistic": 8.5, "reacting_until": env_step + 5000, "wall_time": wall_time}
-    return json.dumps(record if changed_share is None else {**record, "changed_share": changed_share, "flow_reset": "last"})
+    return json.dumps(record if changed_share is None else {**record, "changed_share": changed_share, "flow_reset": "last",
+                                                            "authority": 0.25})
 
 
 def designed_run() -> list[tuple[str, float, str]]:
@@ -128,8 +129,10 @@ def test_analysis_of_a_designed_run(tmp_path: Path, storage: StoragePlugin) -> N
         "pre_fault_return": -10.0, "post_fault_return": -10.0, "post_fault_first_return": -25.0,
         "steps_to_recover": 1000, "recovery_threshold": pytest.approx(-10.18), "recovery_reference": -10.0,
         "detection_step": 2650, "detection_delay": 150, "false_alarms": 1,
-        "detections": [{"kind": "change", "env_step": 1500, "changed_share": None, "flow_reset": "none"},
-                       {"kind": "change", "env_step": 2650, "changed_share": 0.9, "flow_reset": "last"}],
+        "detections": [{"kind": "change", "env_step": 1500, "changed_share": None, "flow_reset": "none",
+                        "authority": None},
+                       {"kind": "change", "env_step": 2650, "changed_share": 0.9, "flow_reset": "last",
+                        "authority": 0.25}],
         "final_performance": -30.0,
         "final_performance_std": 0.0, "pre_fault_sampled_return": -10.0, "final_sampled_return": -30.0, "window": 10,
         "act_only_episodes": 0, "restarts": 0,

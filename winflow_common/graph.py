@@ -197,7 +197,9 @@ class AdaptationRecord:
     change_step Page's estimate of where the change began; reacting_until the env step the reaction
     ends at (env_step when the reaction is off); changed_share the share of the arm's transitions since the
     change that no longer do what G knew of the arm (nan: not measured, as in records written before it);
-    flow_reset what of F the reaction re-initialised ("none", "last": its output layer, "all").
+    flow_reset what of F the reaction re-initialised ("none", "last": its output layer, "all"); authority the
+    actuators' fitted effect on the arm since the change against the arm's before the first change (1: as
+    before, 0.25: a quarter of the torque; nan: not measured, as at a revert), which sets F's horizon.
     """
 
     kind: str
@@ -209,6 +211,7 @@ class AdaptationRecord:
     reacting_until: int
     changed_share: float = math.nan
     flow_reset: str = "none"
+    authority: float = math.nan
     sim_time: float | None = None
     wall_time: float = field(default_factory=time.time)
 
@@ -229,6 +232,7 @@ class AdaptationRecord:
             reacting_until=_int(values.get("reacting_until"), steps),
             changed_share=_finite_or_nan(values.get("changed_share")),
             flow_reset=values["flow_reset"] if isinstance(values.get("flow_reset"), str) else "none",
+            authority=_finite_or_nan(values.get("authority")),
             sim_time=_finite(values.get("sim_time")),
             wall_time=_finite_or_nan(values.get("wall_time")),
         )

@@ -163,7 +163,8 @@ def _detection(text: str, receive_time: float) -> Detection | None:
                      time=record.wall_time if math.isfinite(record.wall_time) else receive_time,
                      sim_time=record.sim_time,
                      changed_share=record.changed_share if math.isfinite(record.changed_share) else None,
-                     flow_reset=record.flow_reset)
+                     flow_reset=record.flow_reset,
+                     authority=record.authority if math.isfinite(record.authority) else None)
 
 
 def readable_bag(bag: Path, out_dir: Path) -> tuple[Path, str | None]:

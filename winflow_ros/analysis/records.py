@@ -75,6 +75,7 @@ class Detection:
     position: float = 0.0
     changed_share: float | None = None  # of the arm's transitions since the change (None: not measured)
     flow_reset: str = "none"  # what of F the reaction re-initialised: none, last, all
+    authority: float | None = None  # the actuators' effect since the change against before (None: not measured)
 
 
 @dataclass(frozen=True)

@@ -172,7 +172,7 @@ def summary_record(run: RunLog, summary: Summary) -> dict:
         "detection_delay": first.detection_delay if first else None,
         "false_alarms": summary.false_alarms,
         "detections": [{"kind": d.kind, "env_step": d.env_steps, "changed_share": d.changed_share,
-                        "flow_reset": d.flow_reset}
+                        "flow_reset": d.flow_reset, "authority": d.authority}
                        for d in run.detections],
         "final_performance": summary.final_mean,
         "final_performance_std": summary.final_std,

@@ -44,7 +44,7 @@ def adaptation_record(agent: WINFlowNetsAgent, detection: dict[str, Any], sim_ti
         reacting_until=(agent.monitor.reacting_until if detection.get("reacted", agent.config.reaction)
                         else detection["env_step"]),
         changed_share=detection.get("changed_share", math.nan), flow_reset=detection.get("flow_reset", "none"),
-        sim_time=sim_time)
+        authority=detection.get("authority", math.nan), sim_time=sim_time)
 
 
 @dataclass(frozen=True)
@@ -103,6 +103,8 @@ class Reporter:
             reaction += f", F re-initialised ({'its output layer' if record.flow_reset == 'last' else 'every layer'})"
         changed = (f"; {record.changed_share:.0%} of its transitions changed" if math.isfinite(record.changed_share)
                    else "")
+        if math.isfinite(record.authority):
+            changed += f"; the actuators move it {record.authority:.0%} as far as before"
         self._ports.log("warning", f"fault monitor: {record.kind} of the arm detected at env step {record.env_step} "
                         f"(began near {record.change_step}; signal {record.signal:.4g}, baseline "
                         f"{record.baseline:.4g}{changed}); {reaction}")

@@ -30,8 +30,10 @@ Reaction (the `reaction` switch on): for `adapt_steps` env steps after a detecti
 buffer keeps the older ones: what still holds, such as the target geometry and unaffected joints,
 keeps being replayed), F takes `adapt_flow_updates_per_episode` updates per episode and G
 `adapt_retrieval_updates` (a short G warm-up on the new arm), F's outflow copy follows at
-`adapt_target_rate` and training actions are drawn at `adapt_sampling_temperature`. With `adapt_discount`
-F's discount is that from the detection until a revert. From the
+`adapt_target_rate` and training actions are drawn at `adapt_sampling_temperature`. Each change
+detection measures the actuators' authority (authority.py: the action's fitted effect on the state since
+the change point, against the arm's before the first change); from the detection until a revert F's
+discount follows it (adapt_horizon_power: a weaker arm takes longer to reach a target). From the
 detection until the next one, G's batches draw `adapt_retrieval_recent_fraction` of their
 transitions from those since the change, so G follows the arm as it is (and the detector's baseline
 with it), and once the reaction ends F's batches draw `adapt_recent_fraction_after` of theirs from
@@ -60,8 +62,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
+from winflow_ros.flownets.authority import NOMINAL_WINDOW, authority, window_effect
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.detector import ChangeDetector, Detection, DetectorSettings
 from winflow_ros.flownets.losses.retrieval import retrieval_loss
@@ -183,6 +187,7 @@ class FaultMonitor:
         self.signals: list[SignalRecord] = []
         self.reacting_from: int | None = None  # change point of the detection being reacted to
         self.reacting_until = 0                # env step the reaction ends at
+        self.nominal_effect: np.ndarray | None = None  # the action's effect on the arm before the first change
 
     def test_episode(self, retrieval: RetrievalNetwork, buffer: EpisodeReplayBuffer, episode_length: int,
                      env_step: int, config: Any, precision: str) -> dict[str, Any] | None:
@@ -201,8 +206,21 @@ class FaultMonitor:
                 window = min(max(env_step - record["change_step"], episode_length), CHANGED_WINDOW, buffer.size)
                 ratios = changed_ratios(retrieval, buffer, window)
                 record["changed_share"] = 1.0 if ratios is None else changed_share(*ratios, CHANGED_RATIO)
+                if record["kind"] == "change":
+                    self._measure_authority(record, buffer, min(max(env_step - record["change_step"], episode_length),
+                                                                buffer.size))
                 self.react(record, config)
         return record
+
+    def _measure_authority(self, record: dict[str, Any], buffer: EpisodeReplayBuffer, since: int) -> None:
+        """record["authority"]: the actuators' authority over the `since` newest transitions, against the arm's
+        before the first change (fitted at it, from the NOMINAL_WINDOW transitions before its change point);
+        left out where either fit lacks data."""
+        if self.nominal_effect is None:
+            self.nominal_effect = window_effect(buffer, since, NOMINAL_WINDOW)
+        effect = window_effect(buffer, 0, since)
+        if effect is not None and self.nominal_effect is not None:
+            record["authority"] = authority(effect, self.nominal_effect)
 
     def react(self, record: dict[str, Any], config: Any) -> None:
         """Decide the reaction to a detection and start it. record["reacted"]: a detection whose changed_share
@@ -293,12 +311,15 @@ class FaultMonitor:
         return scale
 
     def discount(self, config: Any) -> float:
-        """F's discount: adapt_discount (where set) from a reacting change detection on, until a reacting revert
-        (the arm back as G knew it), else config.discount. A weakened arm takes longer to reach a target, so its
-        values need a longer horizon than the intact arm's (docs/learning.md, "The discount")."""
+        """F's discount: from a reacting change detection that measured the actuators' authority on, until a reacting
+        revert (the arm back as G knew it), 1 - (1 - discount) * authority ** adapt_horizon_power, else
+        config.discount. Under a torque scaled by g the arm needs about 1/sqrt(g) times the steps to cover a
+        distance, so its values need that much longer a horizon (power 0.5: 0.975 at a quarter of the torque,
+        docs/learning.md, "Under damage the horizon is short")."""
         reaction = self.last_reaction
-        if config.reaction and config.adapt_discount > 0.0 and reaction is not None and reaction["kind"] == "change":
-            return config.adapt_discount
+        if (config.reaction and reaction is not None and reaction["kind"] == "change"
+                and "authority" in reaction):
+            return 1.0 - (1.0 - config.discount) * float(reaction["authority"]) ** config.adapt_horizon_power
         return config.discount
 
     def plan(self, config: Any, env_steps: int, buffer_size: int) -> BatchPlan:
@@ -331,6 +352,7 @@ class FaultMonitor:
             "signals": [list(pair) for pair in self.signals],
             "reacting_from": -1 if self.reacting_from is None else self.reacting_from,
             "reacting_until": self.reacting_until,
+            "nominal_effect": None if self.nominal_effect is None else self.nominal_effect.tolist(),
         }
 
     def load_state_dict(self, state: dict[str, Any], retrieval: RetrievalNetwork) -> None:
@@ -350,3 +372,5 @@ class FaultMonitor:
         start = int(state["reacting_from"])
         self.reacting_from = None if start < 0 else start
         self.reacting_until = int(state["reacting_until"])
+        nominal = state.get("nominal_effect")  # checkpoints written before it was measured have none
+        self.nominal_effect = None if nominal is None else np.asarray(nominal, dtype=np.float64)

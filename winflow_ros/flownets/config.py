@@ -31,7 +31,7 @@ RUNTIME_FIELDS = frozenset({
     "flow_recency", "flow_recency_min",
     "flow_target_entropy", "flow_beta_lr", "candidate_actions", "greedy_refine_actions",
     "detector_min_ratio", "reaction", "adapt_steps", "adapt_recent_fraction", "adapt_recent_fraction_after", "adapt_share_follows_change", "adapt_target_rate", "adapt_retrieval_updates",
-    "adapt_retrieval_recent_fraction", "adapt_stale_inflow", "adapt_sampling_temperature", "adapt_discount",
+    "adapt_retrieval_recent_fraction", "adapt_stale_inflow", "adapt_sampling_temperature", "adapt_horizon_power",
     "adapt_flow_updates_per_episode", "adapt_flow_reset", "adapt_reset_min_change",
     "adapt_react_min_change",
 })
@@ -255,8 +255,8 @@ class WINFlowNetsConfig:
         help="from a detection on, F's inflow at steps from before the change: both (the observed edge and G's parents), observed (the observed edge only: G follows the arm since the change), retrieved (G's parents only), familiar (both where the step's child state lies near data since the change, else observed)")
     adapt_sampling_temperature: float = _field(1.0, _Rule(float, 1.0, 100.0), section=_FAULTS, probe=True,
         help="training actions drawn from softmax(beta F / this) while reacting (1: as always)")
-    adapt_discount: float = _field(0.0, _Rule(float, 0.0, 1.0), section=_FAULTS, probe=True,
-        help="F's discount from a reacting change detection on, until a reacting revert (0: discount throughout; a weakened arm needs a longer horizon)")
+    adapt_horizon_power: float = _field(0.5, _Rule(float, 0.0, 2.0), section=_FAULTS,
+        help="from a reacting change detection on, until a reacting revert, F's discount is 1 - (1 - discount) * authority^this, authority the actuators' measured effect against the arm's before (a quarter of the torque: 0.975 at 0.95; 0: the discount throughout)")
     adapt_flow_updates_per_episode: int = _int(50, 0, 10_000, section=_FAULTS,
         help="F updates per episode while reacting")
     adapt_flow_reset: str = _field("last", _Rule(str, choices=FLOW_RESETS), section=_FAULTS,
