@@ -26,6 +26,8 @@ import dataclasses
 import json
 import math
 import multiprocessing
+import os
+import shutil
 import statistics
 import sys
 import time
@@ -45,6 +47,7 @@ from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E4
 from winflow_ros.flownets.checkpoint import read_checkpoint  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
 from winflow_ros.env.gym_env import make_env  # noqa: E402
+from winflow_common.atomic_file import atomic_write_bytes, fsync_dir  # noqa: E402
 
 EVAL_EPISODES = 10
 SAC_REACTION = "SAC + the flows' reaction"
@@ -103,8 +106,8 @@ def normal_phase(job: tuple[dict[str, Any], dict[str, Any], int, int, int, str])
             curve.append((agent.env_steps, evaluate(eval_env, agent, EVAL_EPISODES, DEFAULT_EVAL_SEED)[0]))
             next_eval += eval_every
     path.parent.mkdir(parents=True, exist_ok=True)
-    agent.save(path)
-    curve_path.write_text(json.dumps({"curve": curve}))
+    agent.save(path)  # atomic, as the curve: a killed run leaves the whole file or none
+    atomic_write_bytes(curve_path, json.dumps({"curve": curve}).encode())
     seconds = time.perf_counter() - started
     print(f"  normal phase seed {seed}: {agent.env_steps} steps, evals {[round(m, 2) for _, m in curve[-3:]]}, "
           f"{len(agent.detections)} detection(s) ({seconds:.0f} s)", flush=True)
@@ -182,9 +185,15 @@ def sac_normal_phase(job: tuple[int, int, str]) -> dict[str, Any]:
         # room for a fault phase of up to twice the normal phase: a reacting buffer must never fill
         model = SAC("MlpPolicy", make_env(seed=seed), seed=seed, device="cpu", buffer_size=3 * steps + 1)
         model.learn(total_timesteps=steps)
-        path.mkdir(parents=True, exist_ok=True)
-        model.save(path / "model.zip")
-        model.save_replay_buffer(path / "replay.pkl")
+        # Written to a folder of its own, then renamed into place: a killed run leaves the whole cache or none.
+        partial = path.with_name(path.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
+        model.save(partial / "model.zip")
+        model.save_replay_buffer(partial / "replay.pkl")
+        shutil.rmtree(path, ignore_errors=True)  # one torn by a kill before the cache was written this way
+        os.replace(partial, path)
+        fsync_dir(path.parent)
         print(f"  SAC normal phase seed {seed}: {steps} steps", flush=True)
     return {"seed": seed, "path": str(path)}
 

@@ -154,6 +154,22 @@ def test_adaptation_probe_reads_a_longer_run_at_a_shorter_length():
         up_to(run, 6000)
 
 
+def test_adaptation_probe_caches_sacs_normal_phase_whole_or_not_at_all(tmp_path):
+    """The SAC cache is written to a folder of its own and renamed into place; a torn one (from a kill, before
+    this) is trained again and replaced, and a whole one is reused as it is."""
+    sac_normal_phase = _bench_module("bench_adaptation").sac_normal_phase
+    torn = tmp_path / "sac_normal_s0_150"
+    torn.mkdir()
+    (torn / "model.zip").write_bytes(b"torn")
+    assert sac_normal_phase((0, 150, str(tmp_path))) == {"seed": 0, "path": str(torn)}
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["sac_normal_s0_150"]  # no partial folder left
+    assert sorted(path.name for path in torn.iterdir()) == ["model.zip", "replay.pkl"]
+    assert (torn / "model.zip").read_bytes() != b"torn"
+    written = (torn / "replay.pkl").stat().st_mtime_ns
+    sac_normal_phase((0, 150, str(tmp_path)))
+    assert (torn / "replay.pkl").stat().st_mtime_ns == written
+
+
 def test_adaptation_probe_runs_the_references_alone_when_asked(tmp_path):
     """--references-only: the fresh learners under the fault, no normal phase trained (the cache stays empty)."""
     script = [sys.executable, str(REPO / "bench" / "bench_adaptation.py"), "--references-only", "--seeds", "0",
