@@ -203,12 +203,11 @@ class FaultMonitor:
             )
             if record is not None:
                 # G has not trained on this episode yet: it is still the model of the arm before the change.
-                window = min(max(env_step - record["change_step"], episode_length), CHANGED_WINDOW, buffer.size)
-                ratios = changed_ratios(retrieval, buffer, window)
+                since = min(max(env_step - record["change_step"], episode_length), buffer.size)
+                ratios = changed_ratios(retrieval, buffer, min(since, CHANGED_WINDOW))
                 record["changed_share"] = 1.0 if ratios is None else changed_share(*ratios, CHANGED_RATIO)
                 if record["kind"] == "change":
-                    self._measure_authority(record, buffer, min(max(env_step - record["change_step"], episode_length),
-                                                                buffer.size))
+                    self._measure_authority(record, buffer, since)
                 self.react(record, config)
         return record
 
