@@ -26,8 +26,6 @@ import dataclasses
 import json
 import math
 import multiprocessing
-import os
-import shutil
 import statistics
 import sys
 import time
@@ -42,12 +40,13 @@ from bench_learning import default_config, paired_difference, parse_changes, par
 from winflow_ros.env import task  # noqa: E402
 from winflow_ros.analysis import metrics  # noqa: E402
 from winflow_ros.benchmark.report import reference_levels  # noqa: E402
+from winflow_ros.benchmark.results import commit_file  # noqa: E402
 from winflow_ros.benchmark.spec import CONDITION_FAULTS, DEFAULT_EVAL_SEED, ReplayReaction, derived_seed  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.checkpoint import read_checkpoint  # noqa: E402
 from winflow_ros.flownets.trainer import evaluate, run_episode  # noqa: E402
 from winflow_ros.env.gym_env import make_env  # noqa: E402
-from winflow_common.atomic_file import atomic_write_bytes, fsync_dir  # noqa: E402
+from winflow_common.atomic_file import atomic_write_bytes  # noqa: E402
 
 EVAL_EPISODES = 10
 SAC_REACTION = "SAC + the flows' reaction"
@@ -185,15 +184,13 @@ def sac_normal_phase(job: tuple[int, int, str]) -> dict[str, Any]:
         # room for a fault phase of up to twice the normal phase: a reacting buffer must never fill
         model = SAC("MlpPolicy", make_env(seed=seed), seed=seed, device="cpu", buffer_size=3 * steps + 1)
         model.learn(total_timesteps=steps)
-        # Written to a folder of its own, then renamed into place: a killed run leaves the whole cache or none.
-        partial = path.with_name(path.name + ".partial")
-        shutil.rmtree(partial, ignore_errors=True)
-        partial.mkdir(parents=True)
-        model.save(partial / "model.zip")
-        model.save_replay_buffer(partial / "replay.pkl")
-        shutil.rmtree(path, ignore_errors=True)  # one torn by a kill before the cache was written this way
-        os.replace(partial, path)
-        fsync_dir(path.parent)
+        # Each file under a temporary name, then moved into place, the buffer last: where replay.pkl is, both are
+        # whole (a kill left a torn cache before), as SB3Learner.save writes a benchmark run's checkpoint.
+        path.mkdir(parents=True, exist_ok=True)
+        model.save(path / ".model.tmp.zip")
+        commit_file(path / ".model.tmp.zip", path / "model.zip")
+        model.save_replay_buffer(path / ".replay.tmp.pkl")
+        commit_file(path / ".replay.tmp.pkl", path / "replay.pkl")
         print(f"  SAC normal phase seed {seed}: {steps} steps", flush=True)
     return {"seed": seed, "path": str(path)}
 

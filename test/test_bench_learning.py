@@ -155,14 +155,14 @@ def test_adaptation_probe_reads_a_longer_run_at_a_shorter_length():
 
 
 def test_adaptation_probe_caches_sacs_normal_phase_whole_or_not_at_all(tmp_path):
-    """The SAC cache is written to a folder of its own and renamed into place; a torn one (from a kill, before
-    this) is trained again and replaced, and a whole one is reused as it is."""
+    """The SAC cache's files are written under temporary names and moved into place, the buffer last; a torn one
+    (from a kill, before this) is trained again and replaced, and a whole one is reused as it is."""
     sac_normal_phase = _bench_module("bench_adaptation").sac_normal_phase
     torn = tmp_path / "sac_normal_s0_150"
     torn.mkdir()
     (torn / "model.zip").write_bytes(b"torn")
     assert sac_normal_phase((0, 150, str(tmp_path))) == {"seed": 0, "path": str(torn)}
-    assert sorted(path.name for path in tmp_path.iterdir()) == ["sac_normal_s0_150"]  # no partial folder left
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["sac_normal_s0_150"]  # no temporary file left
     assert sorted(path.name for path in torn.iterdir()) == ["model.zip", "replay.pkl"]
     assert (torn / "model.zip").read_bytes() != b"torn"
     written = (torn / "replay.pkl").stat().st_mtime_ns
