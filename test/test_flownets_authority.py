@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 
 from winflow_ros.env.gym_env import make_env
+from winflow_ros.flownets.adaptation import FaultMonitor
 from winflow_ros.flownets.authority import AUTHORITY_RANGE, action_effect, authority, window_effect
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
+from winflow_ros.flownets.detector import DetectorSettings
 
 
 def _linear_arm(rng: np.random.Generator, count: int, gain: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -57,3 +59,35 @@ def test_window_effect_fits_the_stretch_before_the_newest_transitions():
     before, since = window_effect(buffer, 200, 5_000), window_effect(buffer, 0, 200)  # at most what the buffer holds
     assert authority(since, before) == pytest.approx(0.25, abs=0.01)
     assert window_effect(buffer, 800, 100) is None and window_effect(buffer, 790, 100) is None  # too few rows
+
+
+def _add(buffer: EpisodeReplayBuffer, rng: np.random.Generator, gain: float, count: int) -> None:
+    for obs, action, next_obs in zip(*_linear_arm(rng, count, gain)):
+        buffer.add(obs, action, 0.0, next_obs, 0.0, episode_end=False)
+
+
+def test_the_arm_before_the_first_change_detection_is_fitted_at_it_and_never_again():
+    rng, change = np.random.default_rng(2), {"kind": "change"}
+    monitor, buffer = FaultMonitor(DetectorSettings()), EpisodeReplayBuffer(2_000, 4, 2)
+    _add(buffer, rng, 1.0, 600)
+    _add(buffer, rng, 0.25, 200)
+    monitor.detections = [first := dict(change)]
+    monitor._measure_authority(first, buffer, 200)
+    nominal = monitor.nominal_effect.copy()
+    assert first["authority"] == pytest.approx(0.25, abs=0.01)
+    _add(buffer, rng, 0.5, 200)  # a second change: measured against the intact arm, not the mixture before it
+    monitor.detections += [{"kind": "revert"}, second := dict(change)]
+    monitor._measure_authority(second, buffer, 200)
+    assert np.array_equal(monitor.nominal_effect, nominal) and second["authority"] == pytest.approx(0.5, abs=0.01)
+
+    # A first detection with no data before its change point has no intact arm to compare with, and a later
+    # detection does not take the changed arm for it (as a monitor restored from before the fit was kept).
+    monitor, buffer = FaultMonitor(DetectorSettings()), EpisodeReplayBuffer(2_000, 4, 2)
+    _add(buffer, rng, 0.25, 200)
+    monitor.detections = [first := dict(change)]
+    monitor._measure_authority(first, buffer, 200)
+    assert monitor.nominal_effect is None and "authority" not in first
+    _add(buffer, rng, 0.5, 600)
+    monitor.detections.append(second := dict(change))
+    monitor._measure_authority(second, buffer, 200)
+    assert monitor.nominal_effect is None and "authority" not in second

@@ -213,9 +213,9 @@ class FaultMonitor:
 
     def _measure_authority(self, record: dict[str, Any], buffer: EpisodeReplayBuffer, since: int) -> None:
         """record["authority"]: the actuators' authority over the `since` newest transitions, against the arm's
-        before the first change (fitted at it, from the NOMINAL_WINDOW transitions before its change point);
-        left out where either fit lacks data."""
-        if self.nominal_effect is None:
+        before the first change (fitted at that detection only, from the NOMINAL_WINDOW transitions before its
+        change point: a later detection's would mix arms); left out where either fit lacks data."""
+        if sum(detection["kind"] == "change" for detection in self.detections) == 1:  # record is the first
             self.nominal_effect = window_effect(buffer, since, NOMINAL_WINDOW)
         effect = window_effect(buffer, 0, since)
         if effect is not None and self.nominal_effect is not None:
