@@ -50,20 +50,19 @@ def test_on_the_mujoco_arm_damage_reads_its_torque_scale_and_a_reduced_range_sta
     assert 0.7 < authority(action_effect(*_reacher("reduced_rom", 500, 1)), nominal) <= 1.0
 
 
-def test_window_effect_fits_the_stretch_before_the_newest_transitions():
-    rng = np.random.default_rng(1)
-    buffer = EpisodeReplayBuffer(1_000, 4, 2)
-    for gain, count in ((1.0, 600), (0.25, 200)):
-        for obs, action, next_obs in zip(*_linear_arm(rng, count, gain)):
-            buffer.add(obs, action, 0.0, next_obs, 0.0, episode_end=False)
-    before, since = window_effect(buffer, 200, 5_000), window_effect(buffer, 0, 200)  # at most what the buffer holds
-    assert authority(since, before) == pytest.approx(0.25, abs=0.01)
-    assert window_effect(buffer, 800, 100) is None and window_effect(buffer, 790, 100) is None  # too few rows
-
-
 def _add(buffer: EpisodeReplayBuffer, rng: np.random.Generator, gain: float, count: int) -> None:
     for obs, action, next_obs in zip(*_linear_arm(rng, count, gain)):
         buffer.add(obs, action, 0.0, next_obs, 0.0, episode_end=False)
+
+
+def test_window_effect_fits_the_stretch_before_the_newest_transitions():
+    rng = np.random.default_rng(1)
+    buffer = EpisodeReplayBuffer(1_000, 4, 2)
+    _add(buffer, rng, 1.0, 600)
+    _add(buffer, rng, 0.25, 200)
+    before, since = window_effect(buffer, 200, 5_000), window_effect(buffer, 0, 200)  # at most what the buffer holds
+    assert authority(since, before) == pytest.approx(0.25, abs=0.01)
+    assert window_effect(buffer, 800, 100) is None and window_effect(buffer, 790, 100) is None  # too few rows
 
 
 def test_the_arm_before_the_first_change_detection_is_fitted_at_it_and_never_again():
