@@ -388,12 +388,14 @@ def print_tables(runs: list[dict[str, Any]], base: dict[str, Any], configs: list
         threshold = (metrics.recovery_threshold(statistics.fmean(fresh), zero_torque[fault]) if fresh else None)
         print(f"{fault}:" + (f" fresh SAC level {statistics.fmean(fresh):.2f}, recovery threshold {threshold:.2f}"
                              if fresh else ""))
-        for name in [name for name, _ in configs] + references:
+        names = [name for name, _ in configs] + references
+        width = max(len(name) for name in names)
+        for name in names:
             mine = [run for run in fault_runs if run["name"] == name]
             if not mine:  # merged files (--from-json) need not hold every config under every fault
                 continue
             finals = [final(run) for run in mine]
-            line = f"  {name:20s} final {statistics.fmean(finals):7.2f} +- {statistics.pstdev(finals):.2f}"
+            line = f"  {name:{width}s} final {statistics.fmean(finals):7.2f} +- {statistics.pstdev(finals):.2f}"
             if not name.startswith("fresh"):  # a fresh learner has no switch: its curve starts at its first evaluation
                 line += f" | at the switch {statistics.fmean(run['curve'][0][1] for run in mine):6.2f}"
                 # every evaluation after the switch, and how far one moves from the next: level and stability
