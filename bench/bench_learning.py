@@ -62,6 +62,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from winflow_ros.env import task  # noqa: E402
 from winflow_ros.env.gym_env import make_env  # noqa: E402
+from winflow_ros.analysis import metrics  # noqa: E402
 from winflow_ros.analysis.metrics import SAMPLED_EPISODES  # noqa: E402
 from winflow_ros.flownets import WINFlowNetsAgent, WINFlowNetsConfig  # noqa: E402
 from winflow_ros.flownets.networks import NATIVE_BF16_FLAGS, cpu_flags, matmul_precision, resolve_precision  # noqa: E402
@@ -554,7 +555,7 @@ def final_return(run: dict) -> float:
 
 
 def paired_difference(runs: list[dict], first: str, second: str,
-                      resamples: int = 10_000) -> tuple[float, float, float, int] | None:
+                      resamples: int = metrics.PAIRED_RESAMPLES) -> tuple[float, float, float, int] | None:
     """Mean over seeds of first's final return minus second's (same seed), with a 95% bootstrap CI.
 
     Pairing by seed removes what the two runs of one seed share (initial networks, targets), but
@@ -568,9 +569,8 @@ def paired_difference(runs: list[dict], first: str, second: str,
     if len(seeds) < 2 or max(counts.values()) > 1:  # a seed run twice (merged configs): no pairing
         return None
     differences = np.array([finals[first, seed] - finals[second, seed] for seed in seeds])
-    draws = np.random.default_rng(0).choice(differences, size=(resamples, differences.size)).mean(axis=1)
-    low, high = np.percentile(draws, [2.5, 97.5])
-    return float(differences.mean()), float(low), float(high), len(seeds)
+    low, high = metrics.paired_interval(differences, resamples)
+    return float(differences.mean()), low, high, len(seeds)
 
 
 def unpaired_difference(runs: list[dict], first: str, second: str,

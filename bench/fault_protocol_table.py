@@ -27,6 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from winflow_ros.analysis import metrics  # noqa: E402
 from winflow_ros.benchmark.spec import CONDITIONS  # noqa: E402
 
 AFTER_SWITCH = 10_000  # env steps after the switch of the "10k after" column
@@ -71,12 +72,6 @@ def evaluation_count(runs: list[dict], metrics_key: str) -> str:
     return "last " + "/".join(str(count) for count in counts)
 
 
-def bootstrap(differences: np.ndarray, resamples: int = 10_000) -> tuple[float, float]:
-    draws = np.random.default_rng(0).choice(differences, size=(resamples, differences.size)).mean(axis=1)
-    low, high = np.percentile(draws, [2.5, 97.5])
-    return float(low), float(high)
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("folders", nargs="+", type=labelled_folder, metavar="[LABEL=]RESULTS_DIR")
@@ -108,7 +103,7 @@ def main() -> int:
             if len(seeds) < 2:
                 continue
             differences = np.array([finals[first, seed] - finals[second, seed] for seed in seeds])
-            low, high = bootstrap(differences)
+            low, high = metrics.paired_interval(differences)
             print(f"- {first} - {second}: {differences.mean():+.2f} [{low:+.2f}, {high:+.2f}] over seeds {seeds}")
     return 0
 

@@ -8,6 +8,7 @@ from winflow_ros.analysis.metrics import (
     false_alarms,
     first_detection,
     moving_average,
+    paired_interval,
     recovery_reference,
     recovery_threshold,
     steps_to_recover,
@@ -68,3 +69,13 @@ def test_detections_after_a_switch_and_before_it():
     assert false_alarms(detections, 1500) == 2  # at the switch still counts as before it
     assert false_alarms(detections, float("inf")) == 3
     assert false_alarms([], 1000) == 0
+
+
+def test_the_paired_interval_lies_within_the_differences_and_is_a_function_of_them():
+    low, high = paired_interval([0.1, 0.5, 0.3])
+    assert 0.1 <= low < 0.3 < high <= 0.5
+    assert paired_interval([0.1, 0.5, 0.3]) == (low, high)  # a fixed generator: the same interval again
+    assert paired_interval([2.0, 2.0]) == (2.0, 2.0)
+    for bad in ([1.0], [0.1, float("nan")]):
+        with pytest.raises(ValueError):
+            paired_interval(bad)

@@ -15,7 +15,8 @@ EVAL_EVERY = 1000
 POINTS = 25
 
 
-def store_run(store: ResultStore, method: str, condition: str, seed: int, curve: list[float]) -> None:
+def store_run(store: ResultStore, method: str, condition: str, seed: int, curve: list[float],
+              counters: dict | None = None) -> None:
     phases = ["normal"] if condition == "normal" else ["normal", "fault"]
     records = []
     for phase_index, phase in enumerate(phases):
@@ -24,7 +25,7 @@ def store_run(store: ResultStore, method: str, condition: str, seed: int, curve:
             records.append({
                 "step": phase_index * (POINTS - 1) * EVAL_EVERY + phase_step, "phase": phase, "phase_step": phase_step,
                 "eval_mean": float(mean), "eval_std": 1.0, "ci_width": ci_width(1.0, 10), "episodes": 10,
-                "buffer_size": None, "wall_time_s": float(index),
+                "buffer_size": None, "wall_time_s": 60.0 * (index + 1),  # a minute per evaluation
             })
     spec = {
         "method": method, "condition": condition, "seed": seed, "normal_steps": (POINTS - 1) * EVAL_EVERY,
@@ -34,7 +35,7 @@ def store_run(store: ResultStore, method: str, condition: str, seed: int, curve:
     result = {
         "run_id": f"{method}__{condition}__s{seed}", "spec": spec, "records": records,
         "measured_phase": "normal" if condition == "normal" else "fault", "method_config": {},
-        "env_steps": spec["normal_steps"] + spec["fault_steps"], "counters": {},
+        "env_steps": spec["normal_steps"] + spec["fault_steps"], "counters": counters or {},
         "timing": {"wall_s": 60.0, "env_steps_per_s": 100.0}, "versions": {},
     }
     store.write_run(build_summary(result, SETTINGS), records)
@@ -50,7 +51,8 @@ def report(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("report")
     store = ResultStore(tmp_path)
     for seed, offset in enumerate((-0.3, 0.0, 0.3)):
-        store_run(store, "winflownets", "normal", seed, plateau(-3.0, 4, offset))
+        store_run(store, "winflownets", "normal", seed, plateau(-3.0, 4, offset), {"sampled_return": -4.0 + seed})
+        store_run(store, "ppo", "normal", seed, plateau(-12.0, 3, offset))
         store_run(store, "cflownets", "normal", seed, plateau(-5.0, 1, offset))
         store_run(store, "sac", "normal", seed, plateau(-8.0, 2, offset))
         store_run(store, "winflownets", "actuator_damage", seed, plateau(-9.0, 3, offset))
@@ -67,7 +69,7 @@ def table(markdown: str, title: str) -> list[list[str]]:
 def test_table_1_has_the_paper_layout_and_the_hand_computed_values(report):
     _, markdown = report
     rows = {row[0]: row[1:] for row in table(markdown, "## Table 1")}
-    assert list(rows) == ["SAC", "CFlowNets", "WINFlowNets"]  # the paper's order
+    assert list(rows) == ["SAC", "PPO", "CFlowNets", "WINFlowNets"]  # the paper's order
     # Seed mean of the WINFlowNets curve: -40 for 4 points then -3; its last 20 points are all -3.
     assert rows["WINFlowNets"][0] == "**-3.00 ± 0.00**"  # the best final performance is bold
     assert rows["CFlowNets"][0] == "-5.00 ± 0.00"
@@ -92,6 +94,29 @@ def test_details_give_the_spread_over_seeds(report):
     assert winflownets[2] == "0, 1, 2"
     assert winflownets[3] == f"-3.00 ± {np.std([-3.3, -3.0, -2.7]):.2f}"
     assert winflownets[4] == "4,000, 4,000, 4,000"
+
+
+def test_every_method_is_paired_with_sac_by_seed(report):
+    _, markdown = report
+    rows = {(row[0], row[1]): row[2:] for row in table(markdown, "## Against SAC, paired by seed")}
+    assert list(rows) == [("Normal", "PPO"), ("Normal", "CFlowNets"), ("Normal", "WINFlowNets"), ("AD", "WINFlowNets")]
+    # Each seed's last 20 points: -3 + offset against SAC's -8 + offset, so every difference is +5.
+    assert rows["Normal", "WINFlowNets"] == ["0, 1, 2", "-3.30, -3.00, -2.70", "-8.30, -8.00, -7.70",
+                                             "+5.00 [+5.00, +5.00]", "-4.00, -3.00, -2.00"]
+    assert rows["Normal", "PPO"][3:] == ["-4.00 [-4.00, -4.00]", "—, —, —"]  # no sampled return recorded
+    assert rows["AD", "WINFlowNets"][3] == "+1.00 [+1.00, +1.00]"
+
+
+def test_time_to_level_is_sacs_final_or_the_best_level_both_reach(report):
+    _, markdown = report
+    rows = {(row[0], row[1]): row[2:] for row in table(markdown, "## Time to a level")}
+    # SAC's final (-8.00) is below WINFlowNets' whole plateau: WINFlowNets' 5-point windows are all at or
+    # above it from index 4 on (reached at that window's last point, index 8), SAC's from index 2 (index 6).
+    assert rows["Normal", "WINFlowNets"] == ["-8.00", "8,000 steps, 8.0 min", "6,000 steps, 6.0 min"]
+    # PPO ends at -12, below SAC's final: the level is -12. SAC's windows reach it from index 2 on
+    # ((-40 + 4 x -8) / 5 = -14.4 before), PPO's from index 3.
+    assert rows["Normal", "PPO"] == ["-12.00", "7,000 steps, 7.0 min", "6,000 steps, 6.0 min"]
+    assert rows["AD", "WINFlowNets"] == ["-10.00", "7,000 steps, 7.0 min", "5,000 steps, 5.0 min"]
 
 
 def test_the_figures_are_written(report):

@@ -153,6 +153,22 @@ def seed_band(curves: Sequence[Sequence[float]]) -> SeedBand:
     return SeedBand(mean=mean, lower=lower, upper=upper, n_seeds=n)
 
 
+PAIRED_RESAMPLES = 10_000
+
+
+def paired_interval(differences: Sequence[float], resamples: int = PAIRED_RESAMPLES) -> tuple[float, float]:
+    """The 2.5-97.5 % percentile bootstrap interval of the mean of per-seed paired differences.
+
+    Resamples the seeds' differences with replacement (a fixed generator: the interval is a function of
+    the differences). With 3 seeds it is nearly their range: read it as that, not as a t interval."""
+    array = _finite_array(differences, "differences")
+    if array.size < 2:
+        raise ValueError(f"a paired interval needs at least 2 differences, got {array.size}")
+    draws = np.random.default_rng(BOOTSTRAP_SEED).choice(array, size=(resamples, array.size)).mean(axis=1)
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return float(low), float(high)
+
+
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:
     """Means of every `window` consecutive values (len(values) - window + 1 of them)."""
     return np.convolve(values, np.ones(window) / window, mode="valid")

@@ -32,6 +32,7 @@ class CurveGroup:
     steps: np.ndarray        # phase steps of the evaluation points
     means: np.ndarray        # (seeds, points) eval mean return
     ci_widths: np.ndarray    # (seeds, points) 2 std / sqrt(n) of each point
+    wall_times: np.ndarray   # (seeds, points) wall seconds of each point since the phase's first evaluation
     seeds: tuple[int, ...]
     summaries: tuple[dict[str, Any], ...]
     run_steps: np.ndarray      # run env steps of every evaluation, both phases (the switch's step twice)
@@ -104,6 +105,7 @@ def load_groups(store: ResultStore, log: Callable[[str], None]) -> dict[tuple[st
             steps=np.asarray(curves[0][0], dtype=np.int64),
             means=np.asarray([curve[1] for curve in curves]),
             ci_widths=np.asarray([curve[2] for curve in curves]),
+            wall_times=np.asarray([curve[3] for curve in curves]),
             seeds=tuple(run.summary["seed"] for run in kept),
             summaries=tuple(run.summary for run in kept),
             run_steps=np.asarray(whole[0][0], dtype=np.int64),
@@ -117,8 +119,9 @@ def _grid_key(spec: dict[str, Any]) -> tuple[Any, ...]:
     return tuple(spec[name] for name in ("normal_steps", "fault_steps", "eval_every", "eval_episodes", "eval_seed"))
 
 
-def _measured(run: StoredRun) -> tuple[list[int], list[float], list[float]]:
+def _measured(run: StoredRun) -> tuple[list[int], list[float], list[float], list[float]]:
     phase = run.summary["measured_phase"]
     steps, means = phase_curve(run.records, phase)
-    widths = [record["ci_width"] for record in run.records if record["phase"] == phase]
-    return steps, means, widths
+    chosen = [record for record in run.records if record["phase"] == phase]
+    walls = [record["wall_time_s"] - chosen[0]["wall_time_s"] for record in chosen]
+    return steps, means, [record["ci_width"] for record in chosen], walls

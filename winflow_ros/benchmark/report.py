@@ -5,6 +5,9 @@ every metric from the CSVs with the given sample-efficiency settings (analysis.m
 report/report.md with:
 - Table 1 (normal condition): Model | Final Performance | Sample Efficiency,
 - Table 2 (fault conditions): AD and Reduced ROM, Final Perf. / Sample Eff. each,
+- every method against SAC paired by seed (per-seed finals, the mean difference with its bootstrap
+  interval, the flows' sampled returns), and the env steps and wall time each needs to reach the
+  level both it and SAC reach,
 - a per-run details table,
 and, drawn by benchmark.figures, report/curves_<condition>.png (mean over seeds, the bootstrap interval of the seed mean shaded, the
 zero-torque and uniform-random levels of the same evaluation episodes as reference lines; a fault
@@ -128,6 +131,74 @@ def table_faults(groups: dict[tuple[str, str], CurveGroup], settings: metrics.Sa
     return "\n".join(lines)
 
 
+PAIRED_REFERENCE = "sac"  # the method every other is paired with by seed
+LEVEL_WINDOW = 5  # evaluations per window mean: a level is reached when every later window mean is at or above it
+
+
+def _seed_finals(group: CurveGroup, settings: metrics.SampleEfficiencySettings) -> dict[int, float]:
+    return {seed: values["final_mean"] for seed, values in zip(group.seeds, group.seed_metrics(settings))}
+
+
+def _per_seed(values: dict[int, float | None], seeds: list[int]) -> str:
+    return ", ".join("—" if values.get(seed) is None else f"{values[seed]:.2f}" for seed in seeds)
+
+
+def _compared(groups: dict[tuple[str, str], CurveGroup]) -> list[tuple[str, CurveGroup, CurveGroup]]:
+    """(condition label, method's group, SAC's group) for every method run beside SAC on a condition."""
+    pairs = []
+    for condition, label in CONDITION_LABELS.items():
+        if (PAIRED_REFERENCE, condition) in groups:
+            methods = _ordered({method for method, cond in groups if cond == condition} - {PAIRED_REFERENCE})
+            pairs += [(label, groups[method, condition], groups[PAIRED_REFERENCE, condition]) for method in methods]
+    return pairs
+
+
+def table_paired(groups: dict[tuple[str, str], CurveGroup], settings: metrics.SampleEfficiencySettings) -> str | None:
+    """Each method against SAC on the seeds both ran: every seed's final performance, the mean difference
+    with its 95 % bootstrap interval over the seeds (a seed's runs share the env and evaluation episodes,
+    so pairing removes what they have in common), and the flows' sampled return beside their greedy one."""
+    lines = ["| Condition | Model | Seeds | Final per seed | SAC per seed | Minus SAC, mean (95 % bootstrap interval) "
+             "| Sampled return per seed |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for label, group, reference in _compared(groups):
+        finals, sac = _seed_finals(group, settings), _seed_finals(reference, settings)
+        seeds = sorted(set(finals) & set(sac))
+        if not seeds:
+            continue
+        differences = [finals[seed] - sac[seed] for seed in seeds]
+        difference = f"{np.mean(differences):+.2f}"
+        if len(seeds) > 1:
+            difference += " [{:+.2f}, {:+.2f}]".format(*metrics.paired_interval(differences))
+        sampled = {summary["seed"]: (summary.get("counters") or {}).get("sampled_return") for summary in group.summaries}
+        lines.append(f"| {label} | {METHOD_LABELS[group.method]} | {', '.join(map(str, seeds))} | "
+                     f"{_per_seed(finals, seeds)} | {_per_seed(sac, seeds)} | {difference} | {_per_seed(sampled, seeds)} |")
+    return "\n".join(lines) if len(lines) > 2 else None
+
+
+def _time_to(group: CurveGroup, level: float) -> str:
+    """When the seed-mean curve reaches `level` and stays: its env step and the seeds' mean wall time there."""
+    mean = group.band.mean
+    index = metrics.steps_to_recover(list(range(mean.size)), mean, level, LEVEL_WINDOW)
+    if index is None:
+        return "not reached"
+    return f"{int(group.steps[index]):,} steps, {group.wall_times[:, index].mean() / 60:.1f} min"
+
+
+def table_time_to_level(groups: dict[tuple[str, str], CurveGroup],
+                        settings: metrics.SampleEfficiencySettings) -> str | None:
+    """Env steps and wall time until each method and SAC reach the same level and stay there. The level
+    is SAC's final performance, or where either seed-mean curve's last window mean ends below it, the
+    lower of those: the best level both reach."""
+    lines = ["| Condition | Model | Level | Model reaches it after | SAC reaches it after |", "| --- | --- | --- | --- | --- |"]
+    for label, group, reference in _compared(groups):
+        if group.steps.shape != reference.steps.shape or min(group.steps.size, reference.steps.size) < LEVEL_WINDOW:
+            continue
+        ends = [float(metrics.moving_average(g.band.mean, LEVEL_WINDOW)[-1]) for g in (group, reference)]
+        level = min(reference.table_metrics(settings)["final_mean"], *ends)
+        lines.append(f"| {label} | {METHOD_LABELS[group.method]} | {level:.2f} | {_time_to(group, level)} "
+                     f"| {_time_to(reference, level)} |")
+    return "\n".join(lines) if len(lines) > 2 else None
+
+
 def table_details(groups: dict[tuple[str, str], CurveGroup], settings: metrics.SampleEfficiencySettings) -> str:
     """One row per (method, condition): seeds, per-seed metrics, speed."""
     lines = [
@@ -180,6 +251,17 @@ def write_report(out_dir: str | Path, settings: metrics.SampleEfficiencySettings
     faults = table_faults(groups, settings)
     if faults:
         sections += ["## Table 2: faulty environments", faults]
+    paired = table_paired(groups, settings)
+    if paired:
+        sections += ["## Against SAC, paired by seed", "Final performance per seed: the mean of that seed's last 20 "
+                     "evaluations. Sampled return: the mean dense return of the last 20 training episodes, whose "
+                     "actions the flow methods sample (—: the method does not record it).", paired]
+    timed = table_time_to_level(groups, settings)
+    if timed:
+        sections += ["## Time to a level", f"The first evaluation of the seed-mean curve from which every mean of "
+                     f"{LEVEL_WINDOW} consecutive evaluations stays at or above the level, in env steps and in the "
+                     "seeds' mean wall time since the phase's first evaluation (each run's own clock: compare them "
+                     "between runs that shared the machine alike, as the runs of one sweep do).", timed]
     sections += ["## Learning curves", "Mean over seeds of each evaluation, over the run's env steps (a fault "
                  "condition: the normal phase, the fault switch (red dashed line), the fault phase; its table entries "
                  "count from the switch). The right panel's y-range fits the curves after the warm-up; lower values are "
