@@ -9,6 +9,11 @@ count). The default level is the best one every given run reaches: the lowest of
 means. Wall times are the runs' own clocks (wall_time_s, from the start of the run, evaluations
 included), so they compare only between runs that shared the machine the same way (started side by
 side in one sweep, or in two sweeps started together).
+
+Then each results folder's method (RESULTS_DIR/method, from the CSV's path and name) with its final
+performance per seed (the mean of the seed's last 20 evaluations, as the report's tables), and its
+difference from the first one given, paired by seed with a 95 % bootstrap interval: how two sweeps
+with different --set changes compare (a sweep's own report pairs its methods with SAC).
 """
 from __future__ import annotations
 
@@ -20,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from winflow_ros.analysis.metrics import moving_average, steps_to_recover  # noqa: E402
+from winflow_ros.analysis.metrics import final_performance, moving_average, paired_interval, steps_to_recover  # noqa: E402
 from winflow_ros.benchmark.results import records_from_csv  # noqa: E402
 
 
@@ -31,13 +36,34 @@ def time_to_level(records: list[dict], level: float, window: int) -> tuple[int, 
     return None if index is None else (records[index]["step"], records[index]["wall_time_s"])
 
 
+def print_paired_finals(runs: dict[str, list[dict]]) -> None:
+    """Final performance per seed of each RESULTS_DIR/method, and each minus the first, paired by seed."""
+    groups: dict[str, dict[int, float]] = {}
+    for name, records in runs.items():
+        method, _, seed = name.rpartition("__s")
+        means = [record["eval_mean"] for record in records if record["step"] > 0]
+        groups.setdefault(method, {})[int(seed)] = final_performance(means).mean
+    print("final performance (mean of the last 20 evaluations) per seed")
+    for method, finals in groups.items():
+        print(f"  {method:48s} " + ", ".join(f"s{seed} {value:6.2f}" for seed, value in sorted(finals.items())))
+    first, *others = groups
+    for method in others:
+        seeds = sorted(set(groups[method]) & set(groups[first]))
+        if len(seeds) < 2:
+            continue
+        differences = [groups[method][seed] - groups[first][seed] for seed in seeds]
+        low, high = paired_interval(differences)
+        print(f"  {method} - {first}: {np.mean(differences):+.2f} [{low:+.2f}, {high:+.2f}] paired over seeds {seeds}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("csvs", nargs="+", type=Path)
     parser.add_argument("--level", type=float, default=None, help="default: the best level every run reaches")
     parser.add_argument("--window", type=int, default=5, help="evaluations per window mean (default 5)")
     args = parser.parse_args()
-    runs = {path.stem: records_from_csv(path.read_text()) for path in args.csvs}
+    # Named RESULTS_DIR/run: two sweeps' runs of one method and seed have the same file name.
+    runs = {f"{path.parent.parent.name}/{path.stem}": records_from_csv(path.read_text()) for path in args.csvs}
     finals = {name: float(moving_average(np.array([r["eval_mean"] for r in records]), args.window)[-1])
               for name, records in runs.items()}
     level = min(finals.values()) if args.level is None else args.level
@@ -46,7 +72,8 @@ def main() -> None:
     for name, records in runs.items():
         reached = time_to_level(records, level, args.window)
         where = "not reached" if reached is None else f"from env step {reached[0]:7d}, {reached[1] / 60:6.1f} min"
-        print(f"  {name:40s} last window {finals[name]:6.2f}; {where}")
+        print(f"  {name:48s} last window {finals[name]:6.2f}; {where}")
+    print_paired_finals(runs)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,10 @@
 Stored runs are written with the same ResultStore/build_summary the sweep uses; their curves are
 chosen so the table entries can be computed by hand.
 """
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -117,6 +121,18 @@ def test_time_to_level_is_sacs_final_or_the_best_level_both_reach(report):
     # ((-40 + 4 x -8) / 5 = -14.4 before), PPO's from index 3.
     assert rows["Normal", "PPO"] == ["-12.00", "7,000 steps, 7.0 min", "6,000 steps, 6.0 min"]
     assert rows["AD", "WINFlowNets"] == ["-10.00", "7,000 steps, 7.0 min", "5,000 steps, 5.0 min"]
+
+
+def test_the_level_script_pairs_runs_of_two_folders_by_seed(report):
+    out, _ = report
+    runs = sorted((out / "runs").glob("sac__normal__s*.csv")) + sorted((out / "runs").glob("winflownets__normal__s*.csv"))
+    script = Path(__file__).resolve().parents[1] / "bench" / "time_to_level.py"
+    lines = subprocess.run([sys.executable, str(script), *map(str, runs)], check=True, capture_output=True,
+                           text=True).stdout.splitlines()
+    assert lines[0].startswith("level -8.30 (the lowest last window mean)")  # SAC seed 0 ends lowest
+    assert f"  {out.name}/winflownets__normal__s0" in lines[4] and "from env step    8000" in lines[4]
+    assert lines[-1] == (f"  {out.name}/winflownets__normal - {out.name}/sac__normal: +5.00 [+5.00, +5.00] "
+                         "paired over seeds [0, 1, 2]")
 
 
 def test_the_figures_are_written(report):
