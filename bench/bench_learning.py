@@ -563,14 +563,14 @@ def paired_difference(runs: list[dict], first: str, second: str,
     (another config, another precision, another CPU) grows within a few thousand steps into runs
     about 0.5 apart at 20k steps (docs/learning.md, issue 16 round 3). None with fewer than 2 paired seeds.
     """
-    finals = {(run["name"], run["seed"]): final_return(run) for run in runs}
-    seeds = sorted(seed for name, seed in finals if name == first and (second, seed) in finals)
     counts = collections.Counter((run["name"], run["seed"]) for run in runs if run["name"] in (first, second))
-    if len(seeds) < 2 or max(counts.values()) > 1:  # a seed run twice (merged configs): no pairing
+    if not counts or max(counts.values()) > 1:  # a seed run twice (merged configs): no pairing
         return None
-    differences = np.array([finals[first, seed] - finals[second, seed] for seed in seeds])
-    low, high = metrics.paired_interval(differences, resamples)
-    return float(differences.mean()), low, high, len(seeds)
+    finals = [{run["seed"]: final_return(run) for run in runs if run["name"] == name} for name in (first, second)]
+    difference = metrics.paired_difference(*finals, resamples=resamples)
+    if difference is None or difference.interval is None:
+        return None
+    return difference.mean, *difference.interval, len(difference.seeds)
 
 
 def unpaired_difference(runs: list[dict], first: str, second: str,

@@ -23,8 +23,6 @@ import statistics
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from winflow_ros.analysis import metrics  # noqa: E402
@@ -97,14 +95,13 @@ def main() -> int:
                   f" | {', '.join('not stabilised' if e is None else str(e) for e in efficiency)}"
                   f" | {cell([run['counters'].get('sampled_return') for run in own])} |")
         print("\nPaired by seed, fault final performance (95 % bootstrap interval over seeds):\n")
-        finals = {(run["method"], run["seed"]): run["metrics"]["final_mean"] for run in members}
+        finals = {method: {run["seed"]: run["metrics"]["final_mean"] for run in members if run["method"] == method}
+                  for method in methods}
         for first, second in itertools.combinations(methods, 2):
-            seeds = sorted(seed for method, seed in finals if method == first and (second, seed) in finals)
-            if len(seeds) < 2:
+            difference = metrics.paired_difference(finals[first], finals[second])
+            if difference is None or difference.interval is None:
                 continue
-            differences = np.array([finals[first, seed] - finals[second, seed] for seed in seeds])
-            low, high = metrics.paired_interval(differences)
-            print(f"- {first} - {second}: {differences.mean():+.2f} [{low:+.2f}, {high:+.2f}] over seeds {seeds}")
+            print(f"- {first} - {second}: {difference} over seeds {list(difference.seeds)}")
     return 0
 
 

@@ -25,14 +25,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from winflow_ros.analysis.metrics import final_performance, moving_average, paired_interval, steps_to_recover  # noqa: E402
+from winflow_ros.analysis.metrics import final_performance, level_reached_at, moving_average, paired_difference  # noqa: E402
 from winflow_ros.benchmark.results import records_from_csv  # noqa: E402
 
 
 def time_to_level(records: list[dict], level: float, window: int) -> tuple[int, float] | None:
     """(env step, wall s) at which the run reaches `level` and stays (None: it does not)."""
-    means = [record["eval_mean"] for record in records]
-    index = steps_to_recover(list(range(len(means))), means, level, window)
+    index = level_reached_at([record["eval_mean"] for record in records], level, window)
     return None if index is None else (records[index]["step"], records[index]["wall_time_s"])
 
 
@@ -48,12 +47,10 @@ def print_paired_finals(runs: dict[str, list[dict]]) -> None:
         print(f"  {method:48s} " + ", ".join(f"s{seed} {value:6.2f}" for seed, value in sorted(finals.items())))
     first, *others = groups
     for method in others:
-        seeds = sorted(set(groups[method]) & set(groups[first]))
-        if len(seeds) < 2:
+        difference = paired_difference(groups[method], groups[first])
+        if difference is None or difference.interval is None:
             continue
-        differences = [groups[method][seed] - groups[first][seed] for seed in seeds]
-        low, high = paired_interval(differences)
-        print(f"  {method} - {first}: {np.mean(differences):+.2f} [{low:+.2f}, {high:+.2f}] paired over seeds {seeds}")
+        print(f"  {method} - {first}: {difference} paired over seeds {list(difference.seeds)}")
 
 
 def main() -> None:

@@ -7,7 +7,9 @@ from winflow_ros.analysis.metrics import (
     FRESH_LEARNER_LEVELS,
     false_alarms,
     first_detection,
+    level_reached_at,
     moving_average,
+    paired_difference,
     paired_interval,
     recovery_reference,
     recovery_threshold,
@@ -79,3 +81,22 @@ def test_the_paired_interval_lies_within_the_differences_and_is_a_function_of_th
     for bad in ([1.0], [0.1, float("nan")]):
         with pytest.raises(ValueError):
             paired_interval(bad)
+
+
+def test_the_paired_difference_uses_the_seeds_both_ran_and_their_interval():
+    difference = paired_difference({0: -3.0, 1: -4.0, 2: -5.0, 7: 9.0}, {0: -3.5, 1: -4.1, 2: -5.3})
+    assert difference.seeds == (0, 1, 2)
+    assert difference.mean == pytest.approx((0.5 + 0.1 + 0.3) / 3)
+    assert difference.interval == paired_interval([-3.0 - -3.5, -4.0 - -4.1, -5.0 - -5.3])
+    assert str(difference) == "+0.30 [{:+.2f}, {:+.2f}]".format(*difference.interval)
+    single = paired_difference({4: -3.0}, {4: -3.25})
+    assert (single.seeds, single.interval, str(single)) == ((4,), None, "+0.25")
+    assert paired_difference({0: -3.0}, {1: -3.0}) is None
+
+
+def test_a_level_is_reached_where_every_later_window_mean_stays_at_or_above_it():
+    values = [-9.0, -5.0, -4.0, -6.0, -4.0, -4.0, -4.0]
+    assert level_reached_at(values, -5.0, 1) == 4  # -4.0 at index 2 falls back to -6.0
+    assert level_reached_at(values, -5.0, 2) == 2  # windows (-4, -6) and (-6, -4) average -5.0: at the level counts
+    assert level_reached_at(values, -3.0, 1) is None
+    assert level_reached_at(values[:1], -10.0, 2) is None  # shorter than the window

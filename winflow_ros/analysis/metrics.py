@@ -169,6 +169,31 @@ def paired_interval(differences: Sequence[float], resamples: int = PAIRED_RESAMP
     return float(low), float(high)
 
 
+@dataclass(frozen=True)
+class PairedDifference:
+    """One method's final minus another's on the seeds both ran: the mean and, with 2 or more seeds, its
+    paired_interval (None with one seed)."""
+
+    seeds: tuple[int, ...]
+    mean: float
+    interval: tuple[float, float] | None
+
+    def __str__(self) -> str:
+        interval = "" if self.interval is None else " [{:+.2f}, {:+.2f}]".format(*self.interval)
+        return f"{self.mean:+.2f}{interval}"
+
+
+def paired_difference(first: Mapping[int, float], second: Mapping[int, float],
+                      resamples: int = PAIRED_RESAMPLES) -> PairedDifference | None:
+    """first[seed] - second[seed] over the seeds in both maps ({seed: final}); None when they share none."""
+    seeds = tuple(sorted(set(first) & set(second)))
+    if not seeds:
+        return None
+    differences = [first[seed] - second[seed] for seed in seeds]
+    interval = paired_interval(differences, resamples) if len(seeds) > 1 else None
+    return PairedDifference(seeds=seeds, mean=float(np.mean(differences)), interval=interval)
+
+
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:
     """Means of every `window` consecutive values (len(values) - window + 1 of them)."""
     return np.convolve(values, np.ones(window) / window, mode="valid")
@@ -232,6 +257,12 @@ def steps_to_recover(steps: Sequence[int], values: Sequence[float], threshold: f
         return None
     first = 0 if below.size == 0 else int(below[-1]) + 1
     return int(step_array[first + window - 1])
+
+
+def level_reached_at(values: Sequence[float], level: float, window: int) -> int | None:
+    """Index of the first value from which every mean of `window` consecutive values is at or above
+    `level` (steps_to_recover on the points' own indices): where a curve reaches a level and stays."""
+    return steps_to_recover(list(range(len(values))), values, level, window)
 
 
 # Mean over seeds 0 and 1 of fresh SAC's final return (mean of its last 3 evaluations on the benchmark's

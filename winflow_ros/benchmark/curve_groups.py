@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from winflow_ros.analysis import metrics
-from winflow_ros.benchmark.results import ResultStore, StoredRun, phase_curve
+from winflow_ros.benchmark.results import ResultStore, StoredRun, phase_records
 
 METHOD_LABELS = {
     "sac": "SAC", "sac_reaction": "SAC + the flows' reaction", "ppo": "PPO", "ddpg": "DDPG", "cflownets": "CFlowNets",
@@ -120,8 +120,7 @@ def _grid_key(spec: dict[str, Any]) -> tuple[Any, ...]:
 
 
 def _measured(run: StoredRun) -> tuple[list[int], list[float], list[float], list[float]]:
-    phase = run.summary["measured_phase"]
-    steps, means = phase_curve(run.records, phase)
-    chosen = [record for record in run.records if record["phase"] == phase]
-    walls = [record["wall_time_s"] - chosen[0]["wall_time_s"] for record in chosen]
-    return steps, means, [record["ci_width"] for record in chosen], walls
+    """(phase steps, evaluation means, CI widths, wall seconds since the phase began) of the measured phase."""
+    chosen = phase_records(run.records, run.summary["measured_phase"])
+    return ([record["phase_step"] for record in chosen], [record["eval_mean"] for record in chosen],
+            [record["ci_width"] for record in chosen], [record["wall_time_s"] - chosen[0]["wall_time_s"] for record in chosen])

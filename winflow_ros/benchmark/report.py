@@ -161,13 +161,10 @@ def table_paired(groups: dict[tuple[str, str], CurveGroup], settings: metrics.Sa
              "| Sampled return per seed |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for label, group, reference in _compared(groups):
         finals, sac = _seed_finals(group, settings), _seed_finals(reference, settings)
-        seeds = sorted(set(finals) & set(sac))
-        if not seeds:
+        difference = metrics.paired_difference(finals, sac)
+        if difference is None:
             continue
-        differences = [finals[seed] - sac[seed] for seed in seeds]
-        difference = f"{np.mean(differences):+.2f}"
-        if len(seeds) > 1:
-            difference += " [{:+.2f}, {:+.2f}]".format(*metrics.paired_interval(differences))
+        seeds = list(difference.seeds)
         sampled = {summary["seed"]: (summary.get("counters") or {}).get("sampled_return") for summary in group.summaries}
         lines.append(f"| {label} | {METHOD_LABELS[group.method]} | {', '.join(map(str, seeds))} | "
                      f"{_per_seed(finals, seeds)} | {_per_seed(sac, seeds)} | {difference} | {_per_seed(sampled, seeds)} |")
@@ -176,8 +173,7 @@ def table_paired(groups: dict[tuple[str, str], CurveGroup], settings: metrics.Sa
 
 def _time_to(group: CurveGroup, level: float) -> str:
     """When the seed-mean curve reaches `level` and stays: its env step and the seeds' mean wall time there."""
-    mean = group.band.mean
-    index = metrics.steps_to_recover(list(range(mean.size)), mean, level, LEVEL_WINDOW)
+    index = metrics.level_reached_at(group.band.mean, level, LEVEL_WINDOW)
     if index is None:
         return "not reached"
     return f"{int(group.steps[index]):,} steps, {group.wall_times[:, index].mean() / 60:.1f} min"
@@ -260,8 +256,9 @@ def write_report(out_dir: str | Path, settings: metrics.SampleEfficiencySettings
     if timed:
         sections += ["## Time to a level", f"The first evaluation of the seed-mean curve from which every mean of "
                      f"{LEVEL_WINDOW} consecutive evaluations stays at or above the level, in env steps and in the "
-                     "seeds' mean wall time since the phase's first evaluation (each run's own clock: compare them "
-                     "between runs that shared the machine alike, as the runs of one sweep do).", timed]
+                     "seeds' mean wall time since the phase's first evaluation (each run's own clock: it compares between "
+                     "runs that shared the machine alike, as a sweep's runs started together do until the first "
+                     "of them ends).", timed]
     sections += ["## Learning curves", "Mean over seeds of each evaluation, over the run's env steps (a fault "
                  "condition: the normal phase, the fault switch (red dashed line), the fault phase; its table entries "
                  "count from the switch). The right panel's y-range fits the curves after the warm-up; lower values are "

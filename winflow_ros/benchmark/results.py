@@ -92,9 +92,14 @@ def records_from_csv(text: str) -> list[dict[str, Any]]:
     return records
 
 
+def phase_records(records: list[dict[str, Any]], phase: str) -> list[dict[str, Any]]:
+    """One phase's records, in order."""
+    return [record for record in records if record["phase"] == phase]
+
+
 def phase_curve(records: list[dict[str, Any]], phase: str) -> tuple[list[int], list[float]]:
     """(phase_step, eval_mean) of one phase's records, in order."""
-    chosen = [record for record in records if record["phase"] == phase]
+    chosen = phase_records(records, phase)
     return [record["phase_step"] for record in chosen], [record["eval_mean"] for record in chosen]
 
 
