@@ -1,17 +1,18 @@
 """Env steps and wall time until benchmark runs reach a return level and stay there.
 
-    .venv/bin/python bench/time_to_level.py RUN.csv [RUN.csv ...] [--level X] [--window 5]
+    .venv/bin/python bench/time_to_level.py RUN.csv [RUN.csv ...] [--level X] [--window 5] [--last 20]
 
 Each RUN.csv is a benchmark run's evaluation CSV (RESULTS_DIR/runs/<run>.csv). A run reaches the
 level at the first evaluation from which every mean of `window` consecutive evaluations is at or
-above it (analysis.metrics.steps_to_recover: touching the level once and falling back does not
+above it (analysis.metrics.level_reached_at: touching the level once and falling back does not
 count). The default level is the best one every given run reaches: the lowest of their last window
 means. Wall times are the runs' own clocks (wall_time_s, from the start of the run, evaluations
 included), so they compare only between runs that shared the machine the same way (started side by
 side in one sweep, or in two sweeps started together).
 
 Then each results folder's method (RESULTS_DIR/method, from the CSV's path and name) with its final
-performance per seed (the mean of the seed's last 20 evaluations, as the report's tables), and its
+performance per seed (the mean of the seed's last 20 evaluations, as the report's tables, or of the last
+--last: a 20k run evaluated every 1000 steps has the warm-up among its last 20), and its
 difference from the first one given, paired by seed with a 95 % bootstrap interval: how two sweeps
 with different --set changes compare (a sweep's own report pairs its methods with SAC).
 """
@@ -25,7 +26,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from winflow_ros.analysis.metrics import final_performance, level_reached_at, moving_average, paired_difference  # noqa: E402
+from winflow_ros.analysis.metrics import (  # noqa: E402
+    FINAL_EVALUATIONS,
+    final_performance,
+    level_reached_at,
+    moving_average,
+    paired_difference,
+)
 from winflow_ros.benchmark.results import records_from_csv  # noqa: E402
 
 
@@ -35,14 +42,15 @@ def time_to_level(records: list[dict], level: float, window: int) -> tuple[int, 
     return None if index is None else (records[index]["step"], records[index]["wall_time_s"])
 
 
-def print_paired_finals(runs: dict[str, list[dict]]) -> None:
-    """Final performance per seed of each RESULTS_DIR/method, and each minus the first, paired by seed."""
+def print_paired_finals(runs: dict[str, list[dict]], last: int = FINAL_EVALUATIONS) -> None:
+    """Final performance (the mean of the last `last` evaluations) per seed of each RESULTS_DIR/method, and each
+    minus the first, paired by seed."""
     groups: dict[str, dict[int, float]] = {}
     for name, records in runs.items():
         method, _, seed = name.rpartition("__s")
         means = [record["eval_mean"] for record in records if record["step"] > 0]
-        groups.setdefault(method, {})[int(seed)] = final_performance(means).mean
-    print("final performance (mean of the last 20 evaluations) per seed")
+        groups.setdefault(method, {})[int(seed)] = final_performance(means, last).mean
+    print(f"final performance (mean of the last {last} evaluations) per seed")
     for method, finals in groups.items():
         print(f"  {method:48s} " + ", ".join(f"s{seed} {value:6.2f}" for seed, value in sorted(finals.items())))
     first, *others = groups
@@ -58,6 +66,8 @@ def main() -> None:
     parser.add_argument("csvs", nargs="+", type=Path)
     parser.add_argument("--level", type=float, default=None, help="default: the best level every run reaches")
     parser.add_argument("--window", type=int, default=5, help="evaluations per window mean (default 5)")
+    parser.add_argument("--last", type=int, default=FINAL_EVALUATIONS,
+                        help=f"evaluations per final performance (default {FINAL_EVALUATIONS}, the report's)")
     args = parser.parse_args()
     # Named RESULTS_DIR/run: two sweeps' runs of one method and seed have the same file name.
     runs = {f"{path.parent.parent.name}/{path.stem}": records_from_csv(path.read_text()) for path in args.csvs}
@@ -70,7 +80,7 @@ def main() -> None:
         reached = time_to_level(records, level, args.window)
         where = "not reached" if reached is None else f"from env step {reached[0]:7d}, {reached[1] / 60:6.1f} min"
         print(f"  {name:48s} last window {finals[name]:6.2f}; {where}")
-    print_paired_finals(runs)
+    print_paired_finals(runs, args.last)
 
 
 if __name__ == "__main__":

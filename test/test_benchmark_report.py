@@ -141,3 +141,15 @@ def test_the_figures_are_written(report):
         assert (out / "report" / name).read_bytes()[:4] == b"\x89PNG"
         assert f"]({name})" in markdown
     assert not (out / "report" / "curves_reduced_rom.png").exists()
+
+
+def test_the_level_script_takes_the_finals_over_the_last_n_evaluations(report):
+    """--last 22: WINFlowNets' last 22 trained points hold one -40 (index 3) and 21 at -3 + offset; SAC's are all
+    at -8 + offset. Per seed (-40 + 21 (-3 + o)) / 22 - (-8 + o) = 73/22 - o/22, so the mean is 73/22."""
+    out, _ = report
+    runs = sorted((out / "runs").glob("sac__normal__s*.csv")) + sorted((out / "runs").glob("winflownets__normal__s*.csv"))
+    script = Path(__file__).resolve().parents[1] / "bench" / "time_to_level.py"
+    lines = subprocess.run([sys.executable, str(script), *map(str, runs), "--last", "22"], check=True,
+                           capture_output=True, text=True).stdout.splitlines()
+    assert "final performance (mean of the last 22 evaluations) per seed" in lines
+    assert lines[-1].startswith(f"  {out.name}/winflownets__normal - {out.name}/sac__normal: {73 / 22:+.2f} [")
