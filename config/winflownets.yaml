@@ -28,12 +28,13 @@ outflow_actions: 32             # exp_return: uniform child actions per state in
 # networks (ReLU MLPs)
 flow_hidden: 128                # units per hidden layer of F
 flow_layers: 2                  # hidden layers of F
+flow_layer_norm: true           # LayerNorm before every ReLU of F (with twice the learning rate: docs/learning.md, issue 16)
 retrieval_hidden: 128           # units per hidden layer of G
 retrieval_layers: 3             # hidden layers of G
 matmul_precision: auto          # float32 matrix products: auto (bf16 where the CPU has native bf16, else ieee) | bf16 | ieee
 
 # optimisation (Adam)
-flow_lr: 0.001                  # Adam learning rate of F
+flow_lr: 0.002                  # Adam learning rate of F
 retrieval_lr: 0.0003            # Adam learning rate of G after the warm-up ramp
 retrieval_lr_start: 0.00003     # G's warm-up learning rate ramps linearly from here to retrieval_lr
 flow_batch: transitions         # transitions (uniform single steps) | episodes (whole trajectories, CFlowNets)
@@ -87,7 +88,6 @@ outflow_refine_actions: 0       # exp_return: child actions in the box around th
 
 # networks (ReLU MLPs)
 flow_heads: 1                   # exp_return: members of F; the flow is their minimum (2: clipped double estimates)
-flow_layer_norm: false          # LayerNorm before every ReLU of F
 flow_weight_projection: false   # flow_layer_norm: after each F update, every layer feeding a LayerNorm back to its initial norm
 
 # optimisation (Adam)

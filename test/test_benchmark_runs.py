@@ -184,7 +184,7 @@ def test_a_stored_spec_without_a_probe_field_is_the_same_run_and_without_a_metho
     spec = tiny_spec("winflownets")
     stored = spec.to_dict()
     assert spec.matches(stored)
-    without_probe = {**stored, "flownets_config": {k: v for k, v in stored["flownets_config"].items() if k != "flow_layer_norm"}}
+    without_probe = {**stored, "flownets_config": {k: v for k, v in stored["flownets_config"].items() if k != "flow_weight_projection"}}
     assert spec.matches(without_probe)  # a probe added to the code later: at its default the method is the same
     without_method_field = {**stored, "flownets_config": {k: v for k, v in stored["flownets_config"].items() if k != "flow_beta"}}
     assert not spec.matches(without_method_field)
@@ -201,7 +201,7 @@ def test_a_checkpoint_from_before_a_probe_field_existed_resumes(tmp_path):
         execute_run(spec, str(checkpoint_dir), checkpoint_interval_s=0.0, progress=interrupting_progress(4, []))
     state_path = checkpoint_dir / "state.json"
     state = json.loads(state_path.read_text())
-    del state["spec"]["flownets_config"]["flow_layer_norm"]  # as written by code from before that probe
+    del state["spec"]["flownets_config"]["flow_weight_projection"]  # as written by code from before that probe
     state_path.write_text(json.dumps(state))
     lines: list[str] = []
     execute_run(spec, str(checkpoint_dir), checkpoint_interval_s=0.0, progress=lines.append)

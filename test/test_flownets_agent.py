@@ -159,8 +159,10 @@ def test_evaluation_does_not_shift_the_training_stream():
 
 
 def test_deterministic_action_is_the_argmax_over_candidates():
-    # flow_beta 1: log F is F's output itself (exp_return scales log F by flow_beta).
-    agent = WINFlowNetsAgent(small(variant="winflownets_v1", candidate_actions=4096, flow_layers=1, flow_beta=1.0), 10, 2)
+    # flow_beta 1: log F is F's output itself (exp_return scales log F by flow_beta); no LayerNorm, so the
+    # weights set here are the whole function.
+    agent = WINFlowNetsAgent(small(variant="winflownets_v1", candidate_actions=4096, flow_layers=1, flow_beta=1.0,
+                                   flow_layer_norm=False), 10, 2)
     with torch.no_grad():  # log F(s, a) = 5 relu(a_0 + 2) + bias: grows with a_0
         agent.flow.action_in.weight.copy_(torch.tensor([[1.0, 0.0]] + [[0.0, 0.0]] * 15))
         agent.flow.state_in.weight.zero_()
@@ -178,7 +180,8 @@ def test_deterministic_action_is_the_argmax_over_candidates():
 
 def _tent_peak_agent(**changes) -> WINFlowNetsAgent:
     """An agent whose F is -5 (|a_0 - 0.3| + |a_1 + 0.2|) in reward units: one peak, at (0.3, -0.2)."""
-    agent = WINFlowNetsAgent(small(variant="winflownets_v1", flow_layers=1, flow_beta=1.0, **changes), 10, 2)
+    agent = WINFlowNetsAgent(small(variant="winflownets_v1", flow_layers=1, flow_beta=1.0, flow_layer_norm=False,
+                                   **changes), 10, 2)
     with torch.no_grad():
         agent.flow.state_in.weight.zero_()
         agent.flow.action_in.weight.copy_(torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]

@@ -183,3 +183,21 @@ def test_payload_is_read_without_arbitrary_code(tmp_path):
     checkpoint_module.write_checkpoint(path, {"object": Path("/etc/passwd")})
     with pytest.raises(CheckpointError, match="payload cannot be read"):
         WINFlowNetsAgent.load(path)
+
+
+def test_a_checkpoint_from_before_a_field_existed_loads_with_the_value_the_code_had_then(tmp_path):
+    """Checkpoints written before flow_layer_norm existed hold F without LayerNorm: a missing field takes its former
+    default (FORMER_DEFAULTS), not today's, so the networks fit and training resumes where it stopped."""
+    agent = WINFlowNetsAgent(SMALL.replace(flow_layer_norm=False), 10, 2)
+    train(agent, range(3))
+    path = tmp_path / "old.ckpt"
+    agent.save(path)
+    state = checkpoint_module.read_checkpoint(path)
+    del state["config"]["flow_layer_norm"]
+    checkpoint_module.write_checkpoint(path, state)
+    assert WINFlowNetsConfig().flow_layer_norm  # today's default differs from what the file ran with
+    loaded = WINFlowNetsAgent.load(path)
+    assert not loaded.config.flow_layer_norm
+    assert_equal_states(snapshot(loaded), snapshot(agent))
+    with pytest.raises(ValueError, match="mapping"):
+        WINFlowNetsConfig.from_stored(["flow_lr"])

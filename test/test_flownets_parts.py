@@ -166,7 +166,7 @@ def test_weight_projection_keeps_each_layer_norms_input_layer_at_its_initial_nor
     projected = group_norms(groups)
     assert projected == pytest.approx(initial, rel=1e-5)
     with pytest.raises(ValueError, match="flow_weight_projection needs flow_layer_norm"):
-        WINFlowNetsConfig(flow_weight_projection=True)
+        WINFlowNetsConfig(flow_layer_norm=False, flow_weight_projection=True)
 
 
 def flat_weights(network: torch.nn.Module) -> torch.Tensor:

@@ -265,7 +265,7 @@ def test_a_detection_is_published_logged_and_makes_the_diagnostics_warn():
     config = TINY.replace(detector_signal="episode", detector_threshold=0.05, detector_drift=0.01,
                           detector_min_spread=0.01, adapt_steps=10_000, adapt_react_min_change=0.0)
     loop, ports, _, sim = make_loop(config=config, eval_every_episodes=0)
-    while not ports.adaptations and len(ports.records) < 80:
+    while not ports.adaptations and len(ports.records) < 120:  # it fires after 76-87 episodes, as the seeds fall
         sim.episode()
     (record,) = ports.adaptations
     agent = loop.agent

@@ -182,7 +182,7 @@ class Checkpointable:
         """
         state = read_checkpoint(path)
         try:
-            agent = cls(WINFlowNetsConfig.from_dict(state["config"]), int(state["state_dim"]), int(state["action_dim"]))
+            agent = cls(WINFlowNetsConfig.from_stored(state["config"]), int(state["state_dim"]), int(state["action_dim"]))
             agent._load_state(state)
             rng = state["rng"]
             global_states = (rng["torch_global"], rng["numpy_global"], rng["python_global"])

@@ -178,8 +178,8 @@ class WINFlowNetsConfig:
         help="hidden layers of F")
     flow_heads: int = _int(1, 1, 16, section=_NETWORKS, probe=True,
         help="exp_return: members of F; the flow is their minimum (2: clipped double estimates)")
-    flow_layer_norm: bool = _field(False, _Rule(bool), section=_NETWORKS, probe=True,
-        help="LayerNorm before every ReLU of F")
+    flow_layer_norm: bool = _field(True, _Rule(bool), section=_NETWORKS,
+        help="LayerNorm before every ReLU of F (with twice the learning rate: docs/learning.md, issue 16)")
     flow_weight_projection: bool = _field(False, _Rule(bool), section=_NETWORKS, probe=True,
         help="flow_layer_norm: after each F update, every layer feeding a LayerNorm back to its initial norm")
     retrieval_hidden: int = _int(128, 1, 65_536, section=_NETWORKS,
@@ -189,7 +189,7 @@ class WINFlowNetsConfig:
     matmul_precision: str = _field("auto", _Rule(str, choices=MATMUL_PRECISIONS), section=_NETWORKS,
         help="float32 matrix products: auto (bf16 where the CPU has native bf16, else ieee) | bf16 | ieee")
 
-    flow_lr: float = _positive(1e-3, 1.0, section=_OPTIMISATION,
+    flow_lr: float = _positive(2e-3, 1.0, section=_OPTIMISATION,
         help="Adam learning rate of F")
     retrieval_lr: float = _positive(3e-4, 1.0, section=_OPTIMISATION,
         help="Adam learning rate of G after the warm-up ramp")
@@ -320,6 +320,14 @@ class WINFlowNetsConfig:
         return cls(**values)
 
     @classmethod
+    def from_stored(cls, values: Mapping[str, Any]) -> WINFlowNetsConfig:
+        """The config of a stored agent (a checkpoint's to_dict): a field it lacks was added after it was written,
+        so it takes the value the code had before that field (FORMER_DEFAULTS) where the default changed since."""
+        if not isinstance(values, Mapping):
+            raise ValueError(f"config must be a mapping of field names to values, got {type(values).__name__}")
+        return cls.from_dict({**FORMER_DEFAULTS, **values})
+
+    @classmethod
     def from_yaml(cls, path: str | Path) -> WINFlowNetsConfig:
         """A config from a YAML file holding one mapping of field values (missing fields keep their defaults)."""
         with open(path, encoding="utf-8") as stream:
@@ -339,6 +347,11 @@ class WINFlowNetsConfig:
     def replace(self, **changes: Any) -> WINFlowNetsConfig:
         """A validated copy with some fields changed (unknown names refused)."""
         return self.from_dict({**self.to_dict(), **changes})
+
+
+# Fields added with one default and later given another: a checkpoint written before a field existed ran
+# without it (flow_layer_norm: LayerNorm became the default on 25 Dec 2026).
+FORMER_DEFAULTS: dict[str, Any] = {"flow_layer_norm": False}
 
 
 def _renamed(values: Mapping[str, Any]) -> dict[str, Any]:
