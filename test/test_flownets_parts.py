@@ -12,6 +12,7 @@ from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.flow_update import FlowUpdate, emphasised_window
 from winflow_ros.flownets.losses import FLOW_LOSSES
 from winflow_ros.flownets.neighbours import StoredInputs
+from winflow_ros.flownets import networks
 from winflow_ros.flownets.networks import FlowEnsemble, FlowNetwork, RetrievalNetwork
 from winflow_ros.flownets.phases import VARIANT_TABLE, PhaseSchedule
 from winflow_ros.flownets.retrieval_update import RetrievalUpdate
@@ -276,6 +277,7 @@ def test_the_reaction_widens_sampling_only_while_it_runs():
 
 
 @pytest.mark.parametrize("layer_norm", [False, True])
+@pytest.mark.parametrize("rows_per_pass", [4096, 16])  # 16: the outflow's rows go in slices
 @pytest.mark.parametrize(("state_shape", "action_shape"), [
     ((1, 5), (64, 2)),          # acting: one state, M candidates
     ((8, 1, 5), (8, 33, 2)),    # the outflow's child edges
@@ -283,9 +285,14 @@ def test_the_reaction_widens_sampling_only_while_it_runs():
     ((8, 4, 5), (4, 2)),        # the state has more rows than the actions: the result outgrows them
     ((5,), (3, 2)),
 ])
-def test_the_in_place_path_without_autograd_computes_what_the_autograd_path_does(layer_norm, state_shape, action_shape):
+def test_the_path_without_autograd_computes_what_the_autograd_path_does(layer_norm, rows_per_pass, state_shape,
+                                                                         action_shape, monkeypatch):
+    monkeypatch.setattr(networks, "ROWS_PER_PASS", rows_per_pass)
     torch.manual_seed(0)
     flow, retrieval = FlowNetwork(5, 2, 16, 2, layer_norm=layer_norm), RetrievalNetwork(5, 2, 16, 2)
+    with torch.no_grad():  # LayerNorm weights away from their initial 1 and 0
+        for parameter in flow.parameters():
+            parameter.add_(torch.randn_like(parameter) * 0.3)
     state, action = torch.randn(state_shape), torch.rand(action_shape) * 2.0 - 1.0
     kept = state.clone(), action.clone()
     for network in (flow, retrieval):
@@ -294,5 +301,10 @@ def test_the_in_place_path_without_autograd_computes_what_the_autograd_path_does
         reference = network(state, action).detach()
         assert fast.shape == reference.shape == torch.broadcast_shapes(state_shape[:-1], action_shape[:-1]) + (
             () if network is flow else (5,))
-        assert torch.equal(fast, reference)
+        # Bitwise the same where the path only works in place; else the same up to float rounding (a layer
+        # that takes out its LayerNorm's mean, slices of a matrix product).
+        if (layer_norm and network is flow) or rows_per_pass < 4096:
+            assert torch.allclose(fast, reference, rtol=1e-5, atol=1e-5)
+        else:
+            assert torch.equal(fast, reference)
     assert torch.equal(state, kept[0]) and torch.equal(action, kept[1])  # the inputs are never written

@@ -13,7 +13,7 @@ from winflow_ros.flownets.neighbours import StoredInputs
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.losses import FLOW_LOSSES
 from winflow_ros.flownets.losses.batch import FlowBatch
-from winflow_ros.flownets.networks import FlowEnsemble, FlowNetwork, RetrievalNetwork, matmul_precision
+from winflow_ros.flownets.networks import FlowEnsemble, FlowNetwork, RetrievalNetwork, adam, matmul_precision
 
 COVERING_STATES = 2048  # child states since the change, evenly spaced, that stand for the data G has there
 
@@ -27,9 +27,9 @@ def emphasised_window(filled: int, eta: float, smallest: int, update: int, updat
 
 @torch.no_grad()
 def _move_towards(copy_of_flow: torch.nn.Module, flow: torch.nn.Module, weight: float) -> None:
-    """Every weight of a copy of F moves by `weight` towards F's (the Polyak copy, the greedy average)."""
-    for copied, online in zip(copy_of_flow.parameters(), flow.parameters()):
-        copied.lerp_(online, weight)
+    """Every weight of a copy of F moves by `weight` towards F's (the Polyak copy, the greedy average), in one
+    multi-tensor call (as torch.optim.swa_utils averages)."""
+    torch._foreach_lerp_(list(copy_of_flow.parameters()), list(flow.parameters()), weight)
 
 
 def _uncovered_stale(batch: FlowBatch, covering: StoredInputs) -> FlowBatch:
@@ -69,7 +69,7 @@ class FlowUpdate:
         self.average_rate = average_rate
         self.average_flow = copy.deepcopy(flow).requires_grad_(False) if average_rate > 0.0 else None
         self.averaged_updates = 0  # F updates in the average since it (re)started
-        self.optimizer = torch.optim.Adam(flow.parameters(), lr=lr)
+        self.optimizer = adam(flow.parameters(), lr)
         self.buffer = buffer
         self._replay_rng, self._loss_rng, self._precision = replay_rng, loss_rng, precision
         self.updates = 0

@@ -81,6 +81,17 @@ def matmul_precision(precision: str) -> Iterator[None]:
                 settings.fp32_precision = _precision_saved
 
 
+def adam(parameters: Iterator[nn.Parameter], lr: float) -> torch.optim.Adam:
+    """Adam as F and G train with it: fused, one kernel over all tensors instead of a loop of small ops per
+    tensor (a third of the loop's time for F's 11 tensors; the same update up to float rounding)."""
+    return torch.optim.Adam(parameters, lr=lr, fused=True)
+
+
+# A pass without autograd over more rows than about this many goes in slices: 4096 rows of 128 float32
+# units are 2 MiB per layer output, an L2 cache or two (the outflow's 8448 rows: two slices, 5-15 % faster).
+ROWS_PER_PASS = 4096
+
+
 def _broadcasts_into(shape: torch.Size, into: torch.Size) -> bool:
     """True when a tensor of `shape` broadcasts to exactly `into` (it can be added to one in place).
 
@@ -100,7 +111,7 @@ class _PairMLP(nn.Module):
     def __init__(self, state_dim: int, action_dim: int, hidden: int, layers: int, out_dim: int,
                  layer_norm: bool = False) -> None:
         super().__init__()
-        self.state_dim = state_dim
+        self.state_dim, self.layer_norm = state_dim, layer_norm
         self.state_in = nn.Linear(state_dim, hidden)
         self.action_in = nn.Linear(action_dim, hidden, bias=False)
         body: list[nn.Module] = []
@@ -124,17 +135,66 @@ class _PairMLP(nn.Module):
         return groups
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        hidden = self.action_in(action)
-        state_part = self.state_in(state)
-        if torch.is_grad_enabled() or not _broadcasts_into(state_part.shape, hidden.shape):
-            return self.body(hidden + state_part)
-        # Without autograd (acting, the outflow's 33 child edges per state, G's parents) the sums and ReLUs
-        # go in place: a quarter less time for the outflow, since each new tensor is a pass over memory;
-        # bitwise the same values. (With autograd in-place ops cost copies instead.)
-        hidden += state_part
+        if torch.is_grad_enabled():
+            return self.body(self.action_in(action) + self.state_in(state))
+        return self._evaluate(state, action)
+
+    def _evaluate(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The forward pass without autograd (acting, the outflow's child edges, G's parents): the same
+        values as autograd's path up to float rounding, in about two thirds of the time at the outflow's
+        8448 rows (docs/benchmarks.md, "The update's time"):
+        - a layer that feeds a LayerNorm runs with its weights and bias less their means over its outputs,
+          so it gives h - mean(h) itself, and the LayerNorm is left one pass for the variance and one for
+          the scale (0.6x the native kernel's time);
+        - sums, ReLUs and the scale go in place (each new tensor is a pass over memory; with autograd,
+          in-place ops cost copies instead);
+        - many rows go in slices of about ROWS_PER_PASS, so that each layer's output is still in the
+          CPU's cache when the next layer reads it.
+        """
+        linears = [(layer.weight, layer.bias) for layer in self.body if isinstance(layer, nn.Linear)]
+        state_in = (self.state_in.weight, self.state_in.bias, self.action_in.weight)
+        if self.layer_norm:
+            state_in = (*_centred(self.state_in.weight, self.state_in.bias), _centred(self.action_in.weight, None)[0])
+            linears = [_centred(*params) for params in linears[:-1]] + linears[-1:]  # every layer but the last feeds one
+        slices = round(action.numel() / action.shape[-1] / ROWS_PER_PASS)
+        if slices > 1 and state.dim() == action.dim() and state.shape[0] == action.shape[0] > 1:
+            size = -(-action.shape[0] // slices)
+            return torch.cat([self._pass(state_in, linears, part_state, part_action)
+                              for part_state, part_action in zip(state.split(size), action.split(size))])
+        return self._pass(state_in, linears, state, action)
+
+    def _pass(self, state_in: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+              linears: list[tuple[torch.Tensor, torch.Tensor]], state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        state_weight, state_bias, action_weight = state_in
+        hidden = nn.functional.linear(action, action_weight)
+        state_part = nn.functional.linear(state, state_weight, state_bias)
+        if _broadcasts_into(state_part.shape, hidden.shape):
+            hidden += state_part
+        else:
+            hidden = hidden + state_part
+        linear = iter(linears)
         for layer in self.body:
-            hidden = hidden.relu_() if isinstance(layer, nn.ReLU) else layer(hidden)
+            if isinstance(layer, nn.LayerNorm):
+                hidden = _normalise_centred(hidden, layer)
+            elif isinstance(layer, nn.ReLU):
+                hidden = hidden.relu_()
+            else:
+                hidden = nn.functional.linear(hidden, *next(linear))
         return hidden
+
+
+def _centred(weight: torch.Tensor, bias: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """A linear layer's weights and bias less their means over its outputs: the layer then computes
+    h - mean(h) of what it computed (the mean of a linear map's outputs is the map by the mean weights)."""
+    return weight - weight.mean(0), None if bias is None else bias - bias.mean()
+
+
+def _normalise_centred(hidden: torch.Tensor, norm: nn.LayerNorm) -> torch.Tensor:
+    """norm(hidden) for a hidden of mean 0 over its last axis (a _centred layer's output), in place:
+    hidden / sqrt(mean(hidden^2) + eps) x weight + bias, as nn.LayerNorm computes it (its variance is the
+    biased one)."""
+    scale = torch.linalg.vector_norm(hidden, dim=-1, keepdim=True).square_().div_(hidden.shape[-1]).add_(norm.eps).rsqrt_()
+    return hidden.mul_(scale).mul_(norm.weight).add_(norm.bias)
 
 
 class FlowNetwork(_PairMLP):

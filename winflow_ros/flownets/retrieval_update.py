@@ -9,7 +9,7 @@ import torch
 from winflow_ros.flownets.adaptation import BatchPlan
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.losses.retrieval import retrieval_loss
-from winflow_ros.flownets.networks import RetrievalNetwork, matmul_precision
+from winflow_ros.flownets.networks import RetrievalNetwork, adam, matmul_precision
 
 
 class RetrievalUpdate:
@@ -18,7 +18,7 @@ class RetrievalUpdate:
     def __init__(self, retrieval: RetrievalNetwork, lr: float, buffer: EpisodeReplayBuffer, shared: bool,
                  replay_rng: np.random.Generator, precision: str) -> None:
         self.retrieval = retrieval
-        self.optimizer = torch.optim.Adam(retrieval.parameters(), lr=lr)
+        self.optimizer = adam(retrieval.parameters(), lr)
         self.buffer, self._shared = buffer, shared
         self._replay_rng, self._precision = replay_rng, precision
         self.frozen = False

@@ -172,16 +172,16 @@ def soft_flow_matching_loss(
                 settings.local_width, generator,
             )
         else:
-            child_values = beta * target_flow(value_obs.unsqueeze(2), child_actions)          # (B, L, K)
-            observed_child = beta * target_flow(value_obs, value_action)                      # (B, L)
+            # The observed next action and the K uniform ones in one call of F (one pass over its layers).
+            actions = torch.cat([value_action.unsqueeze(2), child_actions], dim=2)            # (B, L, 1 + K, A)
+            edges = beta * target_flow(value_obs.unsqueeze(2), actions)                       # (B, L, 1 + K)
             # The observed next action is a child edge only where the episode goes on.
-            observed_child = torch.where(has_next, observed_child, torch.full_like(observed_child, -math.inf))
-            edges = torch.cat([observed_child.unsqueeze(-1), child_values], dim=-1)
-            counts = settings.child_actions + has_next.to(child_values.dtype)
+            edges[..., 0].masked_fill_(~has_next, -math.inf)
+            counts = settings.child_actions + has_next.to(edges.dtype)
             if settings.refine_actions:
                 edges = torch.cat([edges, refined_child_values(
-                    target_flow, value_obs, torch.cat([value_action.unsqueeze(2), child_actions], dim=2), edges,
-                    settings.refine_actions, settings.local_width, generator) * beta], dim=-1)
+                    target_flow, value_obs, actions, edges, settings.refine_actions, settings.local_width,
+                    generator) * beta], dim=-1)
                 counts = counts + settings.refine_actions
             soft_value = (torch.logsumexp(edges, dim=-1) - torch.log(counts)) / beta
         if discount >= 1.0:
