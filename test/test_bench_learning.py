@@ -60,6 +60,23 @@ def test_greedy_evaluates_f_and_its_average_on_the_same_points_and_needs_an_aver
     assert refused.returncode != 0 and "has no greedy_average_rate" in refused.stderr
 
 
+def test_update_bench_profiles_the_dual_phase_and_times_fs_passes_against_the_module_pass(tmp_path):
+    def run(*arguments: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(REPO / "bench" / "bench_update.py"), *arguments], cwd=tmp_path,
+                              env=dict(os.environ), capture_output=True, text=True, timeout=300)
+
+    forward = run("forward", "--calls", "1", "--rounds", "1")
+    assert forward.returncode == 0, forward.stderr
+    differences = [float(line.rsplit(" ", 1)[1]) for line in forward.stdout.splitlines() if "largest difference" in line]
+    assert len(differences) == 3 and max(differences) < 1e-4  # the default F's fast pass computes the module's values
+    assert forward.stdout.count("of the nn.Module pass") == 9
+    profiled = run("profile", "--steps", "50", "--top", "5")
+    assert profiled.returncode == 0, profiled.stderr
+    lines = profiled.stdout.splitlines()
+    rows = lines[next(index for index, line in enumerate(lines) if line.startswith("operator")) + 1:]
+    assert len(rows) == 5 and all("%" in row for row in rows)
+
+
 def test_outflow_reports_every_estimator_of_a_saved_agent(tmp_path):
     sys.path.insert(0, str(REPO))
     from winflow_ros.env import task
