@@ -83,12 +83,13 @@ def matmul_precision(precision: str) -> Iterator[None]:
 
 def adam(parameters: Iterator[nn.Parameter], lr: float) -> torch.optim.Adam:
     """Adam as F and G train with it: fused, one kernel over all tensors instead of a loop of small ops per
-    tensor (a third of the loop's time for F's 11 tensors; the same update up to float rounding)."""
+    tensor (half the step's CPU time in `bench/bench_update.py profile`; the same update up to float rounding)."""
     return torch.optim.Adam(parameters, lr=lr, fused=True)
 
 
 # A pass without autograd over more rows than about this many goes in slices: 4096 rows of 128 float32
-# units are 2 MiB per layer output, an L2 cache or two (the outflow's 8448 rows: two slices, 5-15 % faster).
+# units are 2 MiB per layer output, an L2 cache or two (the outflow's 8448 rows: two slices; what they save
+# is printed by `bench/bench_update.py forward`).
 ROWS_PER_PASS = 4096
 
 
@@ -141,11 +142,11 @@ class _PairMLP(nn.Module):
 
     def _evaluate(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The forward pass without autograd (acting, the outflow's child edges, G's parents): the same
-        values as autograd's path up to float rounding, in about two thirds of the time at the outflow's
-        8448 rows (docs/benchmarks.md, "The update's time"):
+        values as autograd's path up to float rounding, in about 0.6 of the nn.Module pass's time at the
+        outflow's 8448 rows (docs/benchmarks.md, "The update's time"):
         - a layer that feeds a LayerNorm runs with its weights and bias less their means over its outputs,
           so it gives h - mean(h) itself, and the LayerNorm is left one pass for the variance and one for
-          the scale (0.6x the native kernel's time);
+          the scale;
         - sums, ReLUs and the scale go in place (each new tensor is a pass over memory; with autograd,
           in-place ops cost copies instead);
         - many rows go in slices of about ROWS_PER_PASS, so that each layer's output is still in the
