@@ -201,3 +201,28 @@ def test_a_checkpoint_from_before_a_field_existed_loads_with_the_value_the_code_
     assert_equal_states(snapshot(loaded), snapshot(agent))
     with pytest.raises(ValueError, match="mapping"):
         WINFlowNetsConfig.from_stored(["flow_lr"])
+
+
+def test_a_checkpoint_of_the_per_tensor_adam_loads_into_the_fused_one_and_trains_on(tmp_path):
+    """Checkpoints from before Adam was fused hold the same moments; they load into the fused optimiser and the
+    agent trains on from them."""
+    agent = WINFlowNetsAgent(SMALL, 10, 2)
+    for update in (agent.flow_update, agent.retrieval_update):  # as the agent was built before
+        network = update.flow if update is agent.flow_update else update.retrieval
+        update.optimizer = torch.optim.Adam(network.parameters(), lr=update.optimizer.param_groups[0]["lr"])
+    train(agent, range(3))
+    path = tmp_path / "per_tensor_adam.ckpt"
+    agent.save(path)
+    loaded = WINFlowNetsAgent.load(path)
+    for optimizer in (loaded.flow_update.optimizer, loaded.retrieval_update.optimizer):
+        assert optimizer.param_groups[0]["fused"]
+    moments = [(saved["exp_avg"], saved["exp_avg_sq"], float(saved["step"]))
+               for saved in agent.flow_update.optimizer.state_dict()["state"].values()]
+    restored = [(kept["exp_avg"], kept["exp_avg_sq"], float(kept["step"]))
+                for kept in loaded.flow_update.optimizer.state_dict()["state"].values()]
+    assert len(moments) == len(restored) > 0
+    assert all(torch.equal(a, b) and torch.equal(c, d) and e == f for (a, c, e), (b, d, f) in zip(moments, restored))
+    updates = loaded.flow_updates
+    train(loaded, range(3, 6))
+    assert loaded.flow_updates > updates
+    assert all(torch.isfinite(parameter).all() for parameter in loaded.flow.parameters())

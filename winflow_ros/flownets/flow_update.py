@@ -13,7 +13,9 @@ from winflow_ros.flownets.neighbours import StoredInputs
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.losses import FLOW_LOSSES
 from winflow_ros.flownets.losses.batch import FlowBatch
-from winflow_ros.flownets.networks import FlowEnsemble, FlowNetwork, RetrievalNetwork, adam, matmul_precision
+from winflow_ros.flownets.networks import (
+    FlowEnsemble, FlowNetwork, RetrievalNetwork, adam, load_adam_state, matmul_precision,
+)
 
 COVERING_STATES = 2048  # child states since the change, evenly spaced, that stand for the data G has there
 
@@ -174,7 +176,7 @@ class FlowUpdate:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.flow.load_state_dict(state["flow"])
         self.target_flow.load_state_dict(state["target_flow"])
-        self.optimizer.load_state_dict(state["flow_optimizer"])
+        load_adam_state(self.optimizer, state["flow_optimizer"])
         if self.average_flow is not None:  # a config with an average was saved by code that writes it
             self.average_flow.load_state_dict(state["average_flow"])
             self.averaged_updates = int(state["averaged_updates"])

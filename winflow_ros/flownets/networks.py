@@ -87,6 +87,15 @@ def adam(parameters: Iterator[nn.Parameter], lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(parameters, lr=lr, fused=True)
 
 
+def load_adam_state(optimizer: torch.optim.Adam, state: dict) -> None:
+    """A checkpoint's Adam state into `optimizer`, which keeps its own `fused`: the saved param groups carry the
+    flag of the code that wrote them, and a checkpoint from before Adam was fused would load as the loop."""
+    fused = [group["fused"] for group in optimizer.param_groups]
+    optimizer.load_state_dict(state)
+    for group, flag in zip(optimizer.param_groups, fused, strict=True):
+        group["fused"] = flag
+
+
 # A pass without autograd over more rows than about this many goes in slices: 4096 rows of 128 float32
 # units are 2 MiB per layer output, an L2 cache or two (the outflow's 8448 rows: two slices; what they save
 # is printed by `bench/bench_update.py forward`).

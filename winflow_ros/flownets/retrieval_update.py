@@ -9,7 +9,7 @@ import torch
 from winflow_ros.flownets.adaptation import BatchPlan
 from winflow_ros.flownets.buffer import EpisodeReplayBuffer
 from winflow_ros.flownets.losses.retrieval import retrieval_loss
-from winflow_ros.flownets.networks import RetrievalNetwork, adam, matmul_precision
+from winflow_ros.flownets.networks import RetrievalNetwork, adam, load_adam_state, matmul_precision
 
 
 class RetrievalUpdate:
@@ -65,6 +65,6 @@ class RetrievalUpdate:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.retrieval.load_state_dict(state["retrieval"])
-        self.optimizer.load_state_dict(state["retrieval_optimizer"])
+        load_adam_state(self.optimizer, state["retrieval_optimizer"])
         self.frozen = bool(state["retrieval_frozen"])
         self.retrieval.requires_grad_(not self.frozen)
